@@ -1,0 +1,53 @@
+"""Shared helpers for the tests of every training script: import a script, run it, read its logs."""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_script(name: str):
+    """Import a top-level training script (e.g. "vsop_continuous") as a module."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def script_env() -> dict:
+    """The environment for a script run in a subprocess: the test envs importable, one torch thread."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return env
+
+
+def run_script(name: str, *args: str, cwd: Path, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
+    """Run `python {name}.py ARGS` in cwd (its runs/ folder lands there) and capture its output."""
+    return subprocess.run([sys.executable, str(ROOT / f"{name}.py"), *args], cwd=cwd, env=script_env(),
+                          capture_output=True, text=True, timeout=timeout, **kwargs)
+
+
+def run_dirs(cwd: Path) -> list[Path]:
+    return sorted(p for p in (cwd / "runs").iterdir() if p.is_dir())
+
+
+def scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """Every scalar a run logged to tensorboard, as {tag: [(step, value), ...]}."""
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def histogram_tags(run_dir: Path) -> list[str]:
+    events = EventAccumulator(str(run_dir), size_guidance={"histograms": 0})
+    events.Reload()
+    return events.Tags()["histograms"]

@@ -1,0 +1,276 @@
+"""Unit tests pinning each algorithmic piece of vsop_continuous.py on hand-made inputs."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import tests.envs  # noqa: F401  (registers the test envs)
+from tests.harness import load_script
+
+vsop = load_script("vsop_continuous")
+
+
+def make_args(**overrides):
+    return dataclasses.replace(vsop.Args(progress=False, cuda=False), **overrides)
+
+
+# ---------------------------------------------------------------- defaults and configuration
+
+
+def test_defaults_are_table_3_vsop_column():
+    a = vsop.Args()
+    assert (a.total_timesteps, a.num_envs, a.num_steps, a.learning_rate, a.adam_eps) == (3_000_000, 1, 2048, 2e-4, 1e-8)
+    assert (a.gamma, a.gae_lambda, a.num_minibatches, a.update_epochs) == (0.99, 0.61, 32, 9)
+    assert (a.max_grad_norm, a.width, a.activation, a.dropout_rate, a.num_weight_decay) == (7.1, 256, "relu", 0.025, 2048)
+    assert (a.vf_coef, a.ent_coef, a.anneal_lr, a.norm_obs, a.norm_reward) == (0.5, 0.0, True, True, True)
+    assert a.spectral_norm and a.thompson and a.relu_advantage and not a.bootstrap_truncated
+    assert a.env_id == "HalfCheetah-v4"
+
+
+def test_config_file_then_command_line(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('learning_rate = 5.5e-4\nnum_minibatches = 2\nspectral_norm = false\nnum_weight_decay = 1024\n')
+    args = vsop.parse_args(["--config", str(cfg), "--num-minibatches", "4"])
+    assert args.learning_rate == 5.5e-4 and args.num_minibatches == 4 and not args.spectral_norm
+    assert args.num_weight_decay == 1024.0 and isinstance(args.num_weight_decay, float)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("learnin_rate = 1e-3\n", "unknown key 'learnin_rate'"),
+    ("num_steps = 2.5\n", "num_steps = 2.5 is not of type int"),
+    ('activation = "gelu"\n', "activation = 'gelu' is not of type 'relu' | 'tanh'"),
+    ("thompson = 1\n", "thompson = 1 is not of type bool"),
+    ("num_steps = \n", "malformed config file"),
+])
+def test_config_errors_name_the_problem(tmp_path, text, message):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    with pytest.raises(vsop.UsageError, match=message.replace("|", r"\|").replace(".", r"\.")):
+        vsop.load_config(str(cfg))
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(vsop.UsageError, match="config file not found"):
+        vsop.load_config(str(tmp_path / "nope.toml"))
+
+
+@pytest.mark.parametrize("name", ["vsop", "vsop_no_spectral", "vsop_no_thompson", "vsop_no_relu"])
+def test_shipped_configs_load(name):
+    values = vsop.load_config(str(vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml"))
+    args = dataclasses.replace(vsop.Args(), **values)
+    vsop.validate_args(args)
+    assert args.total_timesteps == 3_000_000 and args.num_steps == 2048
+
+
+def test_ablation_configs_are_table_2_columns():
+    def cfg(name):
+        return vsop.load_config(str(vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml"))
+
+    s = cfg("vsop_no_spectral")
+    assert not s["spectral_norm"] and (s["learning_rate"], s["gae_lambda"], s["num_minibatches"], s["update_epochs"],
+                                       s["max_grad_norm"], s["dropout_rate"]) == (5.5e-4, 0.93, 2, 6, 8.5, 0.005)
+    t = cfg("vsop_no_thompson")
+    assert not t["thompson"] and (t["learning_rate"], t["gae_lambda"], t["num_minibatches"], t["update_epochs"],
+                                  t["max_grad_norm"], t["dropout_rate"]) == (2.5e-4, 0.76, 32, 8, 7.2, 0.05)
+    r = cfg("vsop_no_relu")
+    assert not r["relu_advantage"] and (r["learning_rate"], r["gae_lambda"], r["num_minibatches"], r["update_epochs"],
+                                        r["max_grad_norm"], r["dropout_rate"]) == (7.5e-4, 0.99, 1, 5, 8.5, 0.025)
+
+
+# ---------------------------------------------------------------- loss
+
+
+def test_loss_equals_formula_on_hand_made_batch():
+    logprob = torch.tensor([-1.0, -2.0, -0.5, -3.0])
+    entropy = torch.tensor([1.0, 1.0, 2.0, 2.0])
+    value = torch.tensor([0.0, 1.0, 2.0, 3.0])
+    adv = torch.tensor([2.0, -1.0, 0.5, -4.0])
+    ret = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    args = make_args(vf_coef=0.5, ent_coef=0.1)
+    loss, pg, v, ent = vsop.vsop_loss(logprob, entropy, value, adv, ret, args)
+    expected_pg = -(2.0 * -1.0 + 0.0 + 0.5 * -0.5 + 0.0) / 4  # = 0.5625
+    expected_v = 0.5 * (1 + 0 + 1 + 4) / 4  # = 0.75
+    assert pg.item() == pytest.approx(expected_pg) and v.item() == pytest.approx(expected_v)
+    assert ent.item() == pytest.approx(1.5)
+    assert loss.item() == pytest.approx(expected_pg - 0.1 * 1.5 + 0.5 * expected_v)
+    _, pg_no_relu, _, _ = vsop.vsop_loss(logprob, entropy, value, adv, ret, make_args(relu_advantage=False))
+    assert pg_no_relu.item() == pytest.approx(-(-2.0 + 2.0 - 0.25 + 12.0) / 4)
+
+
+def test_negative_advantages_contribute_no_policy_gradient():
+    logprob = torch.tensor([-1.0, -2.0, -0.5], requires_grad=True)
+    adv = torch.tensor([1.5, -1.0, -0.1])
+    _, pg, _, _ = vsop.vsop_loss(logprob, torch.zeros(3), torch.zeros(3), adv, torch.zeros(3), make_args())
+    pg.backward()
+    assert logprob.grad.tolist() == pytest.approx([-1.5 / 3, 0.0, 0.0])
+
+
+# ---------------------------------------------------------------- network
+
+
+def test_consistent_dropout_one_mask_per_call_shared_by_rows():
+    torch.manual_seed(0)
+    drop = vsop.ConsistentDropout(0.5)
+    x = torch.ones(8, 1000)
+    y = drop(x)
+    assert torch.equal(y, y[:1].expand_as(y))  # every row got the same mask
+    assert set(y.unique().tolist()) == {0.0, 2.0}  # kept units scaled by 1 / (1 - p)
+    assert 400 < (y[0] == 0).sum() < 600
+    assert not torch.equal(drop(x), y)  # a fresh mask per call
+    drop.eval()
+    assert torch.equal(drop(x), x)
+
+
+def test_hidden_layers_spectrally_normalised_outputs_not():
+    args = make_args()
+    agent = vsop.Agent(5, 2, args)
+    for net in (agent.actor_mean, agent.critic):
+        hidden = [m for m in net if isinstance(m, torch.nn.Linear)]
+        assert [vsop.parametrize.is_parametrized(m, "weight") for m in hidden] == [True, True, False]
+    plain = vsop.Agent(5, 2, make_args(spectral_norm=False))
+    assert not any(vsop.parametrize.is_parametrized(m) for m in plain.modules() if isinstance(m, torch.nn.Linear))
+
+
+def test_spectral_norm_of_normalised_weight_converges_to_one():
+    torch.manual_seed(0)
+    agent = vsop.Agent(11, 3, make_args())
+    with torch.no_grad():  # an "update" that moves the weights far from their power-iteration estimate
+        for p in agent.parameters():
+            p.add_(torch.randn_like(p))
+    agent.train()
+    x = torch.randn(4, 11)
+    for _ in range(500):  # forward passes without updates: one power iteration each
+        agent.actor_mean(x), agent.critic(x)
+    agent.eval()
+    for net in (agent.actor_mean, agent.critic):
+        for layer in [m for m in net if isinstance(m, torch.nn.Linear)][:2]:
+            sigma = torch.linalg.matrix_norm(layer.weight.detach(), ord=2).item()
+            assert sigma == pytest.approx(1.0, abs=1e-3)
+            original = layer.parametrizations.weight.original
+            assert torch.linalg.matrix_norm(original.detach(), ord=2).item() > 2  # it is the division that makes it 1
+
+
+def test_orthogonal_init_and_log_std():
+    torch.manual_seed(0)
+    agent = vsop.Agent(6, 2, make_args(spectral_norm=False))
+    linears = [m for m in agent.actor_mean if isinstance(m, torch.nn.Linear)]
+    critic_out = [m for m in agent.critic if isinstance(m, torch.nn.Linear)][-1]
+    w = linears[1].weight.detach()
+    assert torch.allclose(w @ w.T, 2.0 * torch.eye(256), atol=1e-4)  # orthogonal with gain sqrt(2)
+    out = linears[2].weight.detach()
+    assert torch.allclose(out @ out.T, 1e-4 * torch.eye(2), atol=1e-8)  # gain 0.01
+    c = critic_out.weight.detach()
+    assert (c @ c.T).item() == pytest.approx(1.0, abs=1e-5)  # gain 1
+    assert all(torch.count_nonzero(m.bias) == 0 for m in agent.modules() if isinstance(m, torch.nn.Linear))
+    assert torch.equal(agent.actor_logstd, torch.zeros(1, 2))
+
+
+def test_weight_decay_is_the_dropout_prior():
+    agent = vsop.Agent(3, 1, make_args())
+    opt = vsop.make_optimizer(agent, make_args())
+    assert isinstance(opt, torch.optim.AdamW)
+    assert opt.param_groups[0]["weight_decay"] == pytest.approx((1 - 0.025) / (2 * 2048))
+    assert opt.param_groups[0]["weight_decay"] == pytest.approx(2.38e-4, abs=1e-6)
+    assert opt.param_groups[0]["eps"] == 1e-8
+    no_prior = vsop.make_optimizer(agent, make_args(num_weight_decay=math.inf))
+    assert no_prior.param_groups[0]["weight_decay"] == 0.0
+
+
+def test_log_prob_and_entropy_match_torch_normal():
+    torch.manual_seed(0)
+    agent = vsop.Agent(4, 3, make_args(dropout_rate=0.0))
+    with torch.no_grad():
+        agent.actor_logstd.copy_(torch.tensor([[0.3, -0.2, 0.1]]))
+    obs, action = torch.randn(5, 4), torch.randn(5, 3)
+    logprob, entropy = agent.log_prob_entropy(obs, action)
+    dist = torch.distributions.Normal(agent.actor_mean(obs), agent.actor_logstd.exp())
+    assert torch.allclose(logprob, dist.log_prob(action).sum(-1), atol=1e-5)
+    assert torch.allclose(entropy, dist.entropy().sum(-1), atol=1e-5)
+    torch.manual_seed(1)
+    sampled, sampled_logprob = agent.act(obs)
+    assert torch.allclose(sampled_logprob, dist.log_prob(sampled).sum(-1), atol=1e-5)
+
+
+def test_thompson_sampling_uses_a_fresh_mask_per_action():
+    torch.manual_seed(0)
+    agent = vsop.Agent(4, 2, make_args(dropout_rate=0.2))
+    obs = torch.randn(1, 4)
+    agent.train()  # Thompson sampling: each call is a new posterior sample of the policy
+    means = [agent.actor_mean(obs) for _ in range(5)]
+    assert len({tuple(m.flatten().tolist()) for m in means}) == 5
+    agent.eval()  # --no-thompson: the same policy every time
+    assert torch.equal(agent.actor_mean(obs), agent.actor_mean(obs))
+
+
+# ---------------------------------------------------------------- advantages
+
+
+def test_gae_hand_computed_with_a_done_in_the_middle():
+    gamma, lam = 0.9, 0.5
+    rewards = np.array([[1.0], [2.0], [3.0], [4.0]])
+    values = np.array([[0.5], [1.0], [1.5], [2.0]])
+    dones = np.array([[0.0], [1.0], [0.0], [0.0]])  # the episode ends at step 1 (terminal)
+    next_values = np.array([[1.0], [0.0], [2.0], [2.5]])  # V(s1), terminal, V(s3), bootstrap V(s4)
+    adv = vsop.gae(rewards, values, next_values, dones, gamma, lam)
+    d0, d1, d2, d3 = 1 + 0.9 * 1.0 - 0.5, 2 - 1.0, 3 + 0.9 * 2.0 - 1.5, 4 + 0.9 * 2.5 - 2.0
+    a3 = d3
+    a2 = d2 + 0.45 * a3
+    a1 = d1  # the lambda-return is cut at the done
+    a0 = d0 + 0.45 * a1
+    assert adv[:, 0].tolist() == pytest.approx([a0, a1, a2, a3])
+
+
+def rollout(env_id, **overrides):
+    args = make_args(env_id=env_id, num_steps=8, **overrides)
+    envs = vsop.make_envs(args, "test", args.num_envs)
+    agent = vsop.Agent(1, 1, args)
+    next_obs, _ = envs.reset(seed=0)
+    episodes = []
+    with torch.inference_mode():
+        batch, _ = vsop.collect_rollout(agent, envs, next_obs, args, torch.device("cpu"),
+                                        lambda step, r, length: episodes.append((step, r, length)))
+        values, next_values = vsop.posterior_values(agent, batch, args)
+    envs.close()
+    return args, agent, batch, values, next_values, episodes
+
+
+def test_no_transition_from_a_reset_step_enters_the_batch():
+    # Counting-v0: raw observation = time in episode, episodes of 3 steps, reward 1 every step
+    _, _, batch, _, _, episodes = rollout("tests.envs:Counting-v0", norm_obs=False, norm_reward=False, num_envs=2)
+    times = batch.obs[..., 0].numpy()
+    assert set(np.unique(times)) == {0.0, 1.0, 2.0}  # never the final observation (3) of an ended episode
+    assert times[:, 0].tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
+    assert batch.rewards.tolist() == np.ones((8, 2)).tolist()
+    assert batch.dones[:, 0].tolist() == [0, 0, 1, 0, 0, 1, 0, 0]
+    assert episodes == [(2, 3.0, 3), (2, 3.0, 3), (5, 3.0, 3), (5, 3.0, 3)]  # every env's episodes, raw returns
+
+
+def test_truncation_is_done_by_default_and_bootstrapped_on_request():
+    _, _, batch, values, next_values, _ = rollout("tests.envs:CountingTruncated-v0", norm_obs=False,
+                                                  norm_reward=False, dropout_rate=0.0)
+    assert batch.dones[:, 0].tolist() == [0, 0, 1, 0, 0, 1, 0, 0] and batch.terminated.sum() == 0
+    assert next_values[2, 0] == 0.0 and next_values[0, 0] == values[1, 0]
+    _, agent, batch, values, next_values, _ = rollout("tests.envs:CountingTruncated-v0", norm_obs=False,
+                                                      norm_reward=False, dropout_rate=0.0, bootstrap_truncated=True)
+    with torch.inference_mode():
+        final_value = agent.get_value(torch.tensor([[3.0]])).item()  # V of the final observation, time 3
+        last_value = agent.get_value(batch.next_obs).item()
+    assert next_values[2, 0] == pytest.approx(final_value) and next_values[5, 0] == pytest.approx(final_value)
+    assert next_values[2, 0] != 0.0
+    assert next_values[-1, 0] == pytest.approx(last_value)
+
+
+def test_advantage_samples_average_posterior_value_samples():
+    args, agent, batch, _, _, _ = rollout("tests.envs:Counting-v0", dropout_rate=0.3)
+    agent.train()
+    torch.manual_seed(7)
+    with torch.inference_mode():
+        rows = torch.cat([batch.obs.reshape(8, 1), batch.next_obs])
+        samples = [agent.get_value(rows) for _ in range(3)]  # each one dropout mask for all states
+        torch.manual_seed(7)
+        values, _ = vsop.posterior_values(agent, batch, dataclasses.replace(args, num_advantage_samples=3))
+    assert not torch.equal(samples[0], samples[1])
+    assert values[:, 0] == pytest.approx(torch.stack(samples).mean(0)[:8].numpy())

@@ -1,0 +1,809 @@
+"""VSOP for continuous actions (Gymnasium MuJoCo).
+
+"ReLU to the Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages",
+Jesson, Lu, Gupta, Beltran-Velez, Filos, Foerster, Gal (ICML 2024), arXiv:2306.01460.
+
+VSOP is A3C-style on-policy actor-critic with three changes:
+  1. the policy gradient uses only positive advantages, relu(A) * grad log pi (no ratio, no clipping);
+  2. spectral normalisation of the hidden layers of actor and critic;
+  3. dropout as approximate Bayesian inference (weight decay (1 - p) / (2 N) is its prior), so acting
+     with a freshly sampled dropout mask is Thompson sampling.
+
+Usage:
+    python vsop_continuous.py --env-id Hopper-v4
+    python vsop_continuous.py --config configs/mujoco/vsop_no_relu.toml --env-id Walker2d-v4 --seed 2
+    python vsop_continuous.py --resume runs/Hopper-v4__vsop_continuous__1__1700000000
+    python vsop_continuous.py --eval-only --resume runs/Hopper-v4__vsop_continuous__1__1700000000 --eval-episodes 10
+"""
+
+import collections
+import copy
+import dataclasses
+import difflib
+import math
+import os
+import random
+import signal
+import sys
+import time
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from gymnasium.vector import AutoresetMode
+from torch.nn.utils import parametrize
+from torch.nn.utils.parametrizations import spectral_norm
+from torch.utils.tensorboard import SummaryWriter
+
+SCRIPT = Path(__file__).stem
+
+
+@dataclass
+class Args:
+    exp_name: str = SCRIPT
+    """the name of this experiment; part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    config: str | None = None
+    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    torch_threads: int = 1
+    """CPU threads for torch; one is fastest for these small networks"""
+    track: bool = False
+    """track the run with Weights and Biases"""
+    wandb_project_name: str = "vsop"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    capture_video: bool = False
+    """record videos of the evaluation episodes (and of training env 0) to videos/{run_name}/"""
+    progress: bool = field(default_factory=sys.stdout.isatty)
+    """show a progress bar (default: when stdout is a terminal); plain log lines otherwise"""
+
+    # Checkpoints and evaluation
+    checkpoint_every: int = 10
+    """write runs/{run_name}/checkpoint.pt every this many iterations (0 disables)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (the file or its run folder)"""
+    save_model: bool = False
+    """write runs/{run_name}/model.pt at the end"""
+    eval_episodes: int = 0
+    """evaluate the final policy deterministically for this many episodes"""
+    eval_only: bool = False
+    """only evaluate the policy of --resume, no training"""
+
+    # Algorithm (defaults: the paper's Table 3, VSOP column)
+    env_id: str = "HalfCheetah-v4"
+    """the id of the environment"""
+    total_timesteps: int = 3_000_000
+    """total timesteps of the experiment"""
+    learning_rate: float = 2e-4
+    """the learning rate of the optimizer"""
+    adam_eps: float = 1e-8
+    """the epsilon of the optimizer"""
+    num_envs: int = 1
+    """the number of parallel environments"""
+    async_envs: bool = False
+    """step the environments in subprocesses (AsyncVectorEnv)"""
+    num_steps: int = 2048
+    """the number of steps to run in each environment per rollout"""
+    anneal_lr: bool = True
+    """anneal the learning rate linearly to 0"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.61
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: int = 32
+    """the number of minibatches per epoch"""
+    update_epochs: int = 9
+    """the number of epochs over each rollout"""
+    relu_advantage: bool = True
+    """weight the policy gradient by relu(A); --no-relu-advantage uses A (the paper's "no ReLU" ablation)"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss 0.5 * mean((V - R)^2)"""
+    max_grad_norm: float = 7.1
+    """the maximum norm for gradient clipping"""
+    norm_obs: bool = True
+    """normalise observations by running mean and variance (clipped to +-10)"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return (clipped to +-10)"""
+    bootstrap_truncated: bool = False
+    """bootstrap truncated episodes with the critic's value of the final observation (default: treat as done)"""
+
+    # Network and approximate Bayesian inference
+    width: int = 256
+    """width of the hidden layers"""
+    activation: Literal["relu", "tanh"] = "relu"
+    """activation of the hidden layers"""
+    dropout_rate: float = 0.025
+    """dropout rate after every hidden activation"""
+    spectral_norm: bool = True
+    """spectrally normalise the hidden layers of actor and critic"""
+    num_weight_decay: float = 2048.0
+    """N in the weight decay (1 - p) / (2 N) of the dropout prior; inf gives Adam without decay"""
+    thompson: bool = True
+    """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""
+    num_advantage_samples: int = 1
+    """the number of posterior value samples averaged for GAE"""
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line and exit code 2, before any training."""
+
+
+class Diverged(Exception):
+    """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def load_config(path: str) -> dict:
+    """Read a TOML file of Args fields, checking every key and the type of every value."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    fields = {f.name: f for f in dataclasses.fields(Args)}
+    hints = typing.get_type_hints(Args)
+    for key, value in values.items():
+        if key not in fields or key == "config":
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
+        if not _has_type(value, hints[key]):
+            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
+        if hints[key] is float:  # TOML writes 2048 for 2048.0
+            values[key] = float(value)
+    return values
+
+
+def _has_type(value, hint) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return value in typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _type_name(hint) -> str:
+    if typing.get_origin(hint) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Command-line flags over a --config file over the defaults."""
+    args = tyro.cli(Args, args=argv)
+    if args.config is not None:
+        defaults = dataclasses.replace(Args(), **load_config(args.config), config=args.config)
+        args = tyro.cli(Args, args=argv, default=defaults)
+    return args
+
+
+def validate_args(args: Args) -> None:
+    """Reject settings that cannot train, before anything is built."""
+    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
+                 "width", "num_advantage_samples", "torch_threads"):
+        if getattr(args, name) <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate", "num_weight_decay", "max_grad_norm", "adam_eps"):
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if not 0 <= args.dropout_rate < 1:
+        raise UsageError(f"--dropout-rate must be in [0, 1), got {args.dropout_rate}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.checkpoint_every < 0 or args.eval_episodes < 0:
+        raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise UsageError(
+            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
+        )
+    if args.total_timesteps < batch_size:
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
+        )
+    if args.eval_only and args.resume is None:
+        raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
+    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
+    if ":" not in args.env_id and env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, gym.registry.keys(), n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
+
+
+# ---------------------------------------------------------------- environments
+
+
+def make_env(env_id: str, idx: int, run_name: str, args: Args, video_prefix: str | None = None):
+    """A thunk building one env; the wrappers live inside each env so that every env keeps its own statistics.
+
+    Episode statistics sit beneath the normalisation, so logged returns are the environment's raw returns.
+    """
+
+    def thunk():
+        env = gym.make(env_id, render_mode="rgb_array") if video_prefix else gym.make(env_id)
+        env = gym.wrappers.FlattenObservation(env)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        if video_prefix and idx == 0:
+            env = gym.wrappers.RecordVideo(
+                env, f"videos/{run_name}", name_prefix=video_prefix,
+                episode_trigger=(lambda e: True) if video_prefix == "eval" else None,
+            )
+        env = gym.wrappers.ClipAction(env)
+        if args.norm_obs:
+            env = gym.wrappers.NormalizeObservation(env)
+            env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)
+        if args.norm_reward and video_prefix != "eval":
+            env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
+            env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        return env
+
+    return thunk
+
+
+def make_envs(args: Args, run_name: str, num_envs: int, video_prefix: str | None = None) -> gym.vector.VectorEnv:
+    """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
+    try:
+        probe = gym.make(args.env_id)
+    except gym.error.Error as e:
+        raise UsageError(f"cannot make environment {args.env_id!r}: {e}") from None
+    spaces = probe.observation_space, probe.action_space
+    probe.close()
+    if not isinstance(spaces[1], gym.spaces.Box):
+        raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box")
+    if not isinstance(gym.spaces.flatten_space(spaces[0]), gym.spaces.Box):
+        raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
+    thunks = [make_env(args.env_id, i, run_name, args, video_prefix) for i in range(num_envs)]
+    vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
+    return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+# ---------------------------------------------------------------- network
+
+
+class ConsistentDropout(nn.Module):
+    """Dropout with one Bernoulli mask per forward call, shared by every row of the batch.
+
+    A mask is one sample of the network's weights from the approximate posterior, so a whole batch is
+    evaluated under one sampled network. Identity in eval mode.
+    """
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0:
+            return x
+        keep = 1.0 - self.p
+        mask = torch.empty(x.shape[-1], device=x.device, dtype=x.dtype).bernoulli_(keep)
+        return x * (mask / keep)
+
+
+def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(in_dim: int, out_dim: int, out_gain: float, args: Args) -> nn.Sequential:
+    """Two hidden layers, each spectrally normalised (one power iteration per training forward) and
+    followed by the activation and consistent dropout; a plain linear output layer."""
+    activation = {"relu": nn.ReLU, "tanh": nn.Tanh}[args.activation]
+    layers = []
+    for d_in in (in_dim, args.width):
+        hidden = layer_init(nn.Linear(d_in, args.width), math.sqrt(2))
+        if args.spectral_norm:
+            hidden = spectral_norm(hidden)
+        layers += [hidden, activation(), ConsistentDropout(args.dropout_rate)]
+    layers.append(layer_init(nn.Linear(args.width, out_dim), out_gain))
+    return nn.Sequential(*layers)
+
+
+class Agent(nn.Module):
+    """Separate actor and critic; a diagonal Gaussian policy with a state-independent log-std."""
+
+    def __init__(self, obs_dim: int, act_dim: int, args: Args):
+        super().__init__()
+        self.critic = mlp(obs_dim, 1, 1.0, args)
+        self.actor_mean = mlp(obs_dim, act_dim, 0.01, args)
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample an action and its log-probability (a = mean + std * eps, so log pi needs no density object)."""
+        mean = self.actor_mean(obs)
+        eps = torch.randn_like(mean)
+        action = mean + self.actor_logstd.exp() * eps
+        logprob = (-0.5 * eps.square() - self.actor_logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return action, logprob
+
+    def log_prob_entropy(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.actor_mean(obs)
+        logstd = self.actor_logstd.expand_as(mean)
+        logprob = (-0.5 * ((action - mean) / logstd.exp()).square() - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + logstd).sum(-1)
+        return logprob, entropy
+
+
+def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
+    """AdamW with weight decay (1 - p) / (2 N): the Gaussian prior under which dropout is approximate
+    Bayesian inference. N = inf means no prior, i.e. plain Adam."""
+    weight_decay = (1 - args.dropout_rate) / (2 * args.num_weight_decay)
+    return torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=weight_decay)
+
+
+# ---------------------------------------------------------------- loss and advantages
+
+
+def vsop_loss(
+    logprob: torch.Tensor, entropy: torch.Tensor, value: torch.Tensor,
+    advantages: torch.Tensor, returns: torch.Tensor, args: Args,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-mean(relu(A) log pi) + vf_coef * 0.5 mean((V - R)^2) - ent_coef * entropy.
+
+    No probability ratio, no clipping, no advantage normalisation: actions with negative advantage
+    contribute no policy gradient.
+    """
+    weight = F.relu(advantages) if args.relu_advantage else advantages
+    pg_loss = -(weight * logprob).mean()
+    v_loss = 0.5 * (value - returns).square().mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    return loss, pg_loss, v_loss, entropy_loss
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, dones: np.ndarray,
+        gamma: float, lam: float) -> np.ndarray:
+    """Generalised advantage estimates, arrays shaped [num_steps, num_envs].
+
+    next_values[t] is the value of the state reached by step t, already 0 where it is terminal;
+    dones[t] marks the end of an episode at step t, which cuts the lambda-return there.
+    """
+    advantages = np.zeros_like(rewards)
+    last = np.zeros_like(rewards[0])
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages
+
+
+# ---------------------------------------------------------------- rollout and update
+
+
+@dataclass
+class Batch:
+    """One rollout, shaped [num_steps, num_envs, ...]."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    rewards: np.ndarray
+    dones: np.ndarray  # the episode ended at this step (terminated or truncated)
+    terminated: np.ndarray
+    next_obs: torch.Tensor  # the observation after the last step
+    final_obs: list[tuple[int, int, np.ndarray]]  # (step, env, final observation) of bootstrapped truncations
+
+
+def collect_rollout(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args,
+                    device: torch.device, on_episode) -> tuple[Batch, np.ndarray]:
+    """Run num_steps steps in every env. With Thompson sampling the actor stays in training mode,
+    so each step acts under a freshly sampled dropout mask."""
+    T, E = args.num_steps, args.num_envs
+    obs = torch.zeros((T, E) + envs.single_observation_space.shape, device=device)
+    actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
+    logprobs = torch.zeros((T, E), device=device)
+    rewards, dones, terminated = np.zeros((T, E)), np.zeros((T, E)), np.zeros((T, E))
+    final_obs = []
+    for step in range(T):
+        obs[step] = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+        action, logprobs[step] = agent.act(obs[step])
+        actions[step] = action
+        next_obs, rewards[step], term, trunc, infos = envs.step(action.cpu().numpy())
+        dones[step], terminated[step] = term | trunc, term
+        if args.bootstrap_truncated:
+            final_obs += [(step, e, infos["final_obs"][e]) for e in np.flatnonzero(trunc & ~term)]
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            episode = infos["final_info"]["episode"]
+            for e in np.flatnonzero(infos["final_info"]["_episode"]):
+                on_episode(step, float(episode["r"][e]), int(episode["l"][e]))
+    next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+    return Batch(obs, actions, logprobs, rewards, dones, terminated, next_obs_t, final_obs), next_obs
+
+
+def posterior_values(agent: Agent, batch: Batch, args: Args) -> tuple[np.ndarray, np.ndarray]:
+    """Values of every state in the batch and of the state after each step.
+
+    Each sample evaluates all states in one forward, i.e. under one dropout mask: one posterior sample of
+    the value function. GAE is linear in the values, so averaging K samples of values is averaging K
+    samples of advantages.
+    """
+    T, E = batch.rewards.shape
+    rows = [batch.obs.reshape(T * E, -1), batch.next_obs]
+    if batch.final_obs:
+        rows.append(torch.as_tensor(np.stack([o for _, _, o in batch.final_obs]), dtype=torch.float32,
+                                    device=batch.obs.device))
+    rows = torch.cat(rows)
+    v = torch.stack([agent.get_value(rows) for _ in range(args.num_advantage_samples)]).mean(0).cpu().numpy()
+    values = v[: T * E].reshape(T, E)
+    next_values = np.concatenate([values[1:], v[None, T * E: T * E + E]])
+    next_values[batch.dones == 1] = 0.0
+    for i, (step, env, _) in enumerate(batch.final_obs):
+        next_values[step, env] = v[T * E + E + i]
+    return values, next_values
+
+
+def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advantages: torch.Tensor,
+           returns: torch.Tensor, args: Args, iteration: int) -> dict[str, torch.Tensor]:
+    """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient."""
+    obs = batch.obs.reshape(-1, batch.obs.shape[-1])
+    actions = batch.actions.reshape(-1, batch.actions.shape[-1])
+    old_logprobs, advantages, returns = batch.logprobs.reshape(-1), advantages.reshape(-1), returns.reshape(-1)
+    batch_size = obs.shape[0]
+    minibatch_size = batch_size // args.num_minibatches
+    for _ in range(args.update_epochs):
+        perm = torch.randperm(batch_size, device=obs.device)
+        for start in range(0, batch_size, minibatch_size):
+            mb = perm[start: start + minibatch_size]
+            logprob, entropy = agent.log_prob_entropy(obs[mb], actions[mb])
+            value = agent.get_value(obs[mb])
+            loss, pg_loss, v_loss, entropy_loss = vsop_loss(logprob, entropy, value, advantages[mb], returns[mb], args)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            if not (torch.isfinite(loss) and torch.isfinite(grad_norm)):
+                name = "loss" if not torch.isfinite(loss) else "gradient norm"
+                raise Diverged(f"non-finite {name} at iteration {iteration}")
+            optimizer.step()
+    with torch.no_grad():
+        logratio = logprob - old_logprobs[mb]
+        approx_kl = ((logratio.exp() - 1) - logratio).mean()
+    return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy_loss, "approx_kl": approx_kl}
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def env_statistics(envs: gym.vector.VectorEnv, args: Args) -> dict:
+    """The running normalisation statistics of every env."""
+    stats = {}
+    if args.norm_obs:
+        stats["obs_rms"] = list(envs.get_attr("obs_rms"))
+    if args.norm_reward:
+        stats["return_rms"] = list(envs.get_attr("return_rms"))
+    return stats
+
+
+def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
+    for name, values in stats.items():
+        if len(values) == envs.num_envs:
+            envs.set_attr(name, values)
+        else:  # e.g. evaluation envs of another count: start every env from the first env's statistics
+            envs.set_attr(name, [values[0]] * envs.num_envs)
+
+
+def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv,
+                    args: Args, global_step: int, iteration: int) -> None:
+    """Write atomically: a run killed while saving keeps its previous checkpoint."""
+    state = {
+        "script": SCRIPT,
+        "args": dataclasses.asdict(args),
+        "agent": agent.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "env_statistics": env_statistics(envs, args),
+        "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
+        "global_step": global_step,
+        "iteration": iteration,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str) -> tuple[Path, dict]:
+    """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
+    p = Path(path)
+    if p.is_dir():
+        p = next((p / name for name in ("checkpoint.pt", "model.pt") if (p / name).exists()), p / "checkpoint.pt")
+    if not p.is_file():
+        raise UsageError(f"--resume {path}: no checkpoint found")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("script") != SCRIPT:
+        other = state.get("script") if isinstance(state, dict) else None
+        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    return p, state
+
+
+# ---------------------------------------------------------------- evaluation
+
+
+def evaluate(agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device) -> list[float]:
+    """Returns of eval_episodes deterministic episodes: the Gaussian mean, dropout off, normalisation frozen."""
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    envs = make_envs(dataclasses.replace(args, async_envs=False), run_name, 1, "eval" if args.capture_video else None)
+    set_env_statistics(envs, {k: v for k, v in env_stats.items() if k == "obs_rms"})
+    if args.norm_obs:
+        envs.set_attr("update_running_mean", [False])
+    agent.eval()
+    returns = []
+    try:
+        obs, _ = envs.reset(seed=args.seed + 10_000)
+        while len(returns) < args.eval_episodes:
+            with torch.inference_mode():
+                action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
+            obs, _, _, _, infos = envs.step(action.cpu().numpy())
+            if "final_info" in infos and "episode" in infos["final_info"]:
+                returns.append(float(infos["final_info"]["episode"]["r"][0]))
+    except Exception as e:
+        if args.capture_video and ("GL" in str(e) or "EGL" in type(e).__name__ or "render" in str(e).lower()):
+            raise UsageError(f"cannot render video ({e}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa") from None
+        raise
+    finally:
+        envs.close()
+    return returns
+
+
+# ---------------------------------------------------------------- main
+
+
+def select_device(args: Args) -> torch.device:
+    if args.cuda and torch.cuda.is_available():
+        return torch.device("cuda")
+    if args.cuda and "--cuda" in sys.argv:
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
+    return torch.device("cpu")
+
+
+def new_run_name(args: Args) -> str:
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder."""
+    stamp = int(time.time())
+    while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
+        stamp += 1
+    return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+
+
+class StopRequest:
+    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration."""
+
+    def __init__(self):
+        self.requested = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested:  # a second signal stops at once
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"\n{signal.Signals(signum).name}: stopping after this iteration", file=sys.stderr)
+
+
+class Progress:
+    """A progress bar on a terminal; otherwise one plain line per iteration."""
+
+    def __init__(self, args: Args, num_iterations: int, global_step: int):
+        self.num_iterations, self.batch_size = num_iterations, args.num_envs * args.num_steps
+        self.returns = collections.deque(maxlen=20)
+        self.bar = None
+        if args.progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=num_iterations * self.batch_size, initial=global_step, unit="step",
+                            dynamic_ncols=True, file=sys.stdout)
+
+    def print(self, message: str) -> None:
+        if self.bar is not None:
+            self.bar.write(message)
+        else:
+            print(message, flush=True)
+
+    def episode(self, episodic_return: float) -> None:
+        self.returns.append(episodic_return)
+
+    def iteration(self, iteration: int, global_step: int, sps: int) -> None:
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        if self.bar is not None:
+            self.bar.update(global_step - self.bar.n)
+            self.bar.set_postfix(SPS=sps, mean_return=mean_return)
+            return
+        eta = (self.num_iterations - iteration) * self.batch_size / max(sps, 1)
+        print(f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps}, "
+              f"mean_return(last 20)={mean_return}, ETA={time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def main(args: Args) -> None:
+    validate_args(args)
+    checkpoint = None
+    if args.resume is not None:
+        checkpoint_path, checkpoint = load_checkpoint(args.resume)
+        run_name = checkpoint_path.parent.name
+    else:
+        run_name = new_run_name(args)
+    run_dir = Path("runs", run_name) if checkpoint is None else checkpoint_path.parent
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = select_device(args)
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
+
+    envs = make_envs(args, run_name, args.num_envs, "train" if args.capture_video and not args.eval_only else None)
+    agent = Agent(int(np.prod(envs.single_observation_space.shape)),
+                  int(np.prod(envs.single_action_space.shape)), args).to(device)
+    optimizer = make_optimizer(agent, args)
+    global_step, start_iteration = 0, 1
+    if checkpoint is not None:
+        try:
+            agent.load_state_dict(checkpoint["agent"])
+        except RuntimeError:
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
+        set_env_statistics(envs, checkpoint["env_statistics"])
+        global_step = checkpoint["global_step"]
+        if args.eval_only:
+            envs.close()
+            run_evaluation(agent, args, run_name, run_dir, checkpoint["env_statistics"], device, global_step)
+            return
+        if "optimizer" not in checkpoint:
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        random.setstate(checkpoint["rng"]["python"])
+        np.random.set_state(checkpoint["rng"]["numpy"])
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        if device.type == "cuda" and checkpoint["rng"]["cuda"]:
+            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+        start_iteration = checkpoint["iteration"] + 1
+        if start_iteration > num_iterations:
+            envs.close()
+            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
+            return
+        print(f"resuming {run_dir} at global_step={global_step}; episodes restart from a fresh reset")
+
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                   config=dataclasses.asdict(args), name=run_name, id=run_name, resume="allow", save_code=True)
+    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+    writer = SummaryWriter(str(run_dir), purge_step=global_step if checkpoint is not None else None)
+    if checkpoint is None:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+            f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
+    checkpoint_path = run_dir / "checkpoint.pt"
+    stop = StopRequest()
+    progress = Progress(args, num_iterations, global_step)
+
+    def on_episode(step: int, episodic_return: float, length: int) -> None:
+        episode_step = global_step + (step + 1) * args.num_envs
+        progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+        writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+        writer.add_scalar("charts/episodic_length", length, episode_step)
+        progress.episode(episodic_return)
+
+    next_obs, _ = envs.reset(seed=args.seed + start_iteration - 1)
+    start_time, start_step = time.time(), global_step
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            # the last finite state, restored if this iteration diverges
+            last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
+            if args.anneal_lr:
+                optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
+            agent.train(args.thompson)
+            # The parameters are fixed during a rollout, so each normalised weight is computed once (one
+            # power iteration) and shared by every step and by the value samples.
+            with torch.inference_mode(), parametrize.cached():
+                batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
+                values, next_values = posterior_values(agent, batch, args)
+            global_step += batch_size
+            advantages = gae(batch.rewards, values, next_values, batch.dones, args.gamma, args.gae_lambda)
+            returns = advantages + values
+            agent.train()
+            stats = update(agent, optimizer, batch, torch.as_tensor(advantages, dtype=torch.float32, device=device),
+                           torch.as_tensor(returns, dtype=torch.float32, device=device), args, iteration)
+            if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                raise Diverged(f"non-finite parameters at iteration {iteration}")
+
+            var_returns = np.var(returns)
+            explained_var = np.nan if var_returns == 0 else 1 - np.var(returns - values) / var_returns
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            for name, value in stats.items():
+                writer.add_scalar(f"losses/{name}", value.item(), global_step)
+            writer.add_scalar("losses/explained_variance", explained_var, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            writer.add_histogram("histograms/advantages", advantages, global_step)
+            writer.add_histogram("histograms/relu_advantages", np.maximum(advantages, 0.0), global_step)
+            progress.iteration(iteration, global_step, sps)
+
+            stopping = stop.requested and iteration < num_iterations
+            if stopping or (args.checkpoint_every and (iteration % args.checkpoint_every == 0
+                                                       or iteration == num_iterations)):
+                save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
+            if stopping:
+                progress.print(f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                               f"continue with --resume {run_dir}")
+                return
+        env_stats = env_statistics(envs, args)
+    except Diverged as e:
+        agent.load_state_dict(last_finite[0])
+        optimizer.load_state_dict(last_finite[1])
+        save_checkpoint(checkpoint_path, agent, optimizer, envs, args, last_finite[2], iteration - 1)
+        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
+    finally:
+        progress.close()
+        writer.close()
+        envs.close()
+
+    if args.save_model:
+        torch.save({"script": SCRIPT, "args": dataclasses.asdict(args), "agent": agent.state_dict(),
+                    "env_statistics": env_stats, "global_step": global_step}, run_dir / "model.pt")
+        print(f"model saved to {run_dir / 'model.pt'}")
+    if args.eval_episodes:
+        run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
+
+
+def run_evaluation(agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict,
+                   device: torch.device, global_step: int) -> None:
+    if not args.eval_episodes:
+        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
+    returns = evaluate(agent, args, run_name, env_stats, device)
+    with SummaryWriter(str(run_dir)) as writer:
+        for episode, episodic_return in enumerate(returns):
+            writer.add_scalar("eval/episodic_return", episodic_return, global_step + episode)
+    print(f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
+          f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})")
+
+
+if __name__ == "__main__":
+    try:
+        main(parse_args())
+    except UsageError as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except Diverged as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(3)
