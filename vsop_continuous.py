@@ -195,11 +195,21 @@ def _type_name(hint) -> str:
     return getattr(hint, "__name__", str(hint))
 
 
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "capture_video")
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the defaults."""
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults."""
     args = tyro.cli(Args, args=argv)
+    defaults = Args()
+    if args.resume is not None:
+        saved = load_checkpoint(args.resume)[1]["args"]
+        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
+        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
     if args.config is not None:
-        defaults = dataclasses.replace(Args(), **load_config(args.config), config=args.config)
+        defaults = dataclasses.replace(defaults, **load_config(args.config))
+    if args.resume is not None or args.config is not None:
         args = tyro.cli(Args, args=argv, default=defaults)
     return args
 
@@ -278,7 +288,8 @@ def make_envs(args: Args, run_name: str, num_envs: int, video_prefix: str | None
     probe.close()
     if not isinstance(spaces[1], gym.spaces.Box):
         raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box")
-    if not isinstance(gym.spaces.flatten_space(spaces[0]), gym.spaces.Box):
+    leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
+    if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
         raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
     thunks = [make_env(args.env_id, i, run_name, args, video_prefix) for i in range(num_envs)]
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
@@ -531,6 +542,20 @@ def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, 
     os.replace(tmp, path)
 
 
+def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None,
+                       envs: gym.vector.VectorEnv) -> None:
+    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
+    agent.load_state_dict(state["agent"])
+    set_env_statistics(envs, state["env_statistics"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        random.setstate(state["rng"]["python"])
+        np.random.set_state(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if torch.cuda.is_available() and state["rng"]["cuda"]:
+            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+
+
 def load_checkpoint(path: str) -> tuple[Path, dict]:
     """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
     p = Path(path)
@@ -676,26 +701,19 @@ def main(args: Args) -> None:
     optimizer = make_optimizer(agent, args)
     global_step, start_iteration = 0, 1
     if checkpoint is not None:
+        if not args.eval_only and "optimizer" not in checkpoint:
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
         try:
-            agent.load_state_dict(checkpoint["agent"])
-        except RuntimeError:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+        except (RuntimeError, ValueError):
             envs.close()
             raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
-        set_env_statistics(envs, checkpoint["env_statistics"])
         global_step = checkpoint["global_step"]
         if args.eval_only:
             envs.close()
             run_evaluation(agent, args, run_name, run_dir, checkpoint["env_statistics"], device, global_step)
             return
-        if "optimizer" not in checkpoint:
-            envs.close()
-            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        random.setstate(checkpoint["rng"]["python"])
-        np.random.set_state(checkpoint["rng"]["numpy"])
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if device.type == "cuda" and checkpoint["rng"]["cuda"]:
-            torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
         start_iteration = checkpoint["iteration"] + 1
         if start_iteration > num_iterations:
             envs.close()
@@ -709,7 +727,7 @@ def main(args: Args) -> None:
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                    config=dataclasses.asdict(args), name=run_name, id=run_name, resume="allow", save_code=True)
     # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
-    writer = SummaryWriter(str(run_dir), purge_step=global_step if checkpoint is not None else None)
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
         writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
             f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))

@@ -28,3 +28,10 @@ class Counting(gym.Env):
 gym.register("Counting-v0", entry_point=Counting)
 gym.register("CountingTruncated-v0", entry_point=Counting, kwargs={"terminate": False})
 gym.register("NanReward-v0", entry_point=Counting, kwargs={"length": 50, "reward": float("nan")})
+gym.register("DiscreteObservations-v0", entry_point="tests.envs:DiscreteObservations")
+
+
+class DiscreteObservations(Counting):
+    def __init__(self):
+        super().__init__()
+        self.observation_space = gym.spaces.Discrete(4)

@@ -1,0 +1,176 @@
+"""End-to-end runs of vsop_continuous.py on real environments: logs, bad input, divergence, resume, eval."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars, script_env
+
+vsop = load_script("vsop_continuous")
+SHORT = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-cuda", "--no-progress"]
+LOGGED = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
+          "losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl",
+          "losses/explained_variance"}
+
+
+def assert_clean_exit(result, code):
+    assert result.returncode == code, result.stdout[-2000:] + result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("env_id, extra", [
+    ("Hopper-v4", []),
+    ("Hopper-v5", ["--num-envs", "2", "--async-envs"]),
+])
+def test_two_iterations_write_every_tag(tmp_path, env_id, extra):
+    steps = 512 * (2 if extra else 1)
+    result = run_script("vsop_continuous", "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra,
+                        cwd=tmp_path)
+    assert_clean_exit(result, 0)
+    (run_dir,) = run_dirs(tmp_path)
+    assert run_dir.name.startswith(f"{env_id}__vsop_continuous__1__")
+    logged = scalars(run_dir)
+    assert LOGGED <= set(logged)
+    assert [step for step, _ in logged["charts/SPS"]] == [steps // 2, steps]
+    returns = logged["charts/episodic_return"]
+    assert len(returns) == result.stdout.count("episodic_return=") > 0
+    assert all(0 < step <= steps for step, _ in returns)
+    assert {"histograms/advantages", "histograms/relu_advantages"} <= set(histogram_tags(run_dir))
+
+
+BAD_INPUTS = [
+    (["--env-id", "Hopperr-v4"], "unknown environment id 'Hopperr-v4'; did you mean Hopper-v4"),
+    (["--env-id", "CartPole-v1"], "CartPole-v1 has a Discrete action space"),
+    (["--env-id", "tests.envs:DiscreteObservations-v0"], "has a Discrete observation space"),
+    (["--num-minibatches", "3"], "num_envs * num_steps = 2048 is not divisible by --num-minibatches 3"),
+    (["--total-timesteps", "1000"], "--total-timesteps 1000 is smaller than one batch"),
+    (["--learning-rate", "0"], "--learning-rate must be positive, got 0.0"),
+    (["--num-steps", "0"], "--num-steps must be positive, got 0"),
+    (["--num-envs", "-1"], "--num-envs must be positive, got -1"),
+    (["--update-epochs", "0"], "--update-epochs must be positive, got 0"),
+    (["--num-minibatches", "0"], "--num-minibatches must be positive, got 0"),
+    (["--dropout-rate", "1.0"], "--dropout-rate must be in [0, 1), got 1.0"),
+    (["--gamma", "1.5"], "--gamma must be in [0, 1], got 1.5"),
+    (["--gae-lambda", "-0.1"], "--gae-lambda must be in [0, 1], got -0.1"),
+    (["--config", "missing.toml"], "config file not found: missing.toml"),
+    (["--config", "."], "cannot read config file ."),
+    (["--config", "bad.toml"], "malformed config file bad.toml"),
+    (["--config", "typo.toml"], "unknown key 'learnig_rate' in config file typo.toml (did you mean 'learning_rate'?)"),
+    (["--config", "wrongtype.toml"], "config file wrongtype.toml: num_steps = '2048' is not of type int"),
+    (["--resume", "nowhere"], "--resume nowhere: no checkpoint found"),
+    (["--resume", "other.pt"], "--resume other.pt: a checkpoint of ppo_continuous, not of vsop_continuous"),
+    (["--eval-only"], "--eval-only needs --resume PATH"),
+]
+
+
+@pytest.mark.parametrize("flags, message", BAD_INPUTS, ids=[" ".join(f) for f, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_and_exit_code_2(tmp_path, flags, message):
+    (tmp_path / "bad.toml").write_text("num_steps = = 3\n")
+    (tmp_path / "typo.toml").write_text("learnig_rate = 1e-3\n")
+    (tmp_path / "wrongtype.toml").write_text('num_steps = "2048"\n')
+    torch.save({"script": "ppo_continuous"}, tmp_path / "other.pt")
+    result = run_script("vsop_continuous", "--env-id", "Hopper-v4", *flags, "--no-cuda", cwd=tmp_path)
+    assert_clean_exit(result, 2)
+    error_lines = [line for line in result.stderr.splitlines() if "error" in line]
+    assert error_lines == [f"vsop_continuous.py: error: {message}"] or message in error_lines[0]
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
+    result = run_script("vsop_continuous", "--env-id", "Hopper-v4", "--total-timesteps", "256", *SHORT[:-2],
+                        "--cuda", "--no-progress", cwd=tmp_path)
+    assert_clean_exit(result, 0)
+    assert "warning: CUDA is not available; running on the CPU" in result.stderr
+
+
+def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path):
+    result = run_script("vsop_continuous", "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024",
+                        *SHORT, cwd=tmp_path)
+    assert_clean_exit(result, 3)
+    (run_dir,) = run_dirs(tmp_path)
+    assert (f"vsop_continuous.py: error: non-finite loss at iteration 1; the last finite state is saved to "
+            f"runs/{run_dir.name}/checkpoint.pt") in result.stderr.splitlines()
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["iteration"] == 0 and state["global_step"] == 0
+    assert all(torch.isfinite(v).all() for v in state["agent"].values())
+
+
+def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
+    flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "vsop_continuous.py"), *flags], cwd=tmp_path,
+                            env=script_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("runs/*/checkpoint.pt")) and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    (run_dir,) = run_dirs(tmp_path)
+    assert "SIGTERM: stopping after this iteration" in err and f"continue with --resume runs/{run_dir.name}" in out
+    stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert 1 <= stopped["iteration"] < 12
+
+    # the state right after loading equals the checkpoint's
+    args = vsop.dataclasses.replace(vsop.Args(**{**stopped["args"], "progress": False}))
+    envs = vsop.make_envs(args, "check", args.num_envs)
+    agent = vsop.Agent(11, 3, args)
+    optimizer = vsop.make_optimizer(agent, args)
+    vsop.restore_checkpoint(stopped, agent, optimizer, envs)
+    assert all(torch.equal(agent.state_dict()[k], v) for k, v in stopped["agent"].items())
+    restored_rms = envs.get_attr("obs_rms")[0]
+    assert np.array_equal(restored_rms.mean, stopped["env_statistics"]["obs_rms"][0].mean)
+    assert restored_rms.count == stopped["env_statistics"]["obs_rms"][0].count
+    assert envs.get_attr("return_rms")[0].var == stopped["env_statistics"]["return_rms"][0].var
+    assert optimizer.state_dict()["state"][0]["step"] == stopped["optimizer"]["state"][0]["step"]
+    envs.close()
+
+    resumed = run_script("vsop_continuous", "--resume", f"runs/{run_dir.name}", "--no-progress", cwd=tmp_path)
+    assert_clean_exit(resumed, 0)
+    assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in resumed.stdout
+    assert run_dirs(tmp_path) == [run_dir]
+    steps = [step for step, _ in scalars(run_dir)["charts/SPS"]]
+    assert steps == list(range(256, 256 * 13, 256))  # monotonic, each iteration once, ending at total_timesteps
+
+    again = run_script("vsop_continuous", "--resume", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
+    assert_clean_exit(again, 0)
+    assert "already finished at global_step=3072; nothing to do" in again.stdout
+
+
+def test_same_seed_same_returns_and_parameters(tmp_path):
+    flags = ["--env-id", "Hopper-v4", "--total-timesteps", "768", "--save-model", *SHORT]
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        assert_clean_exit(run_script("vsop_continuous", *flags, cwd=tmp_path / name), 0)
+    (a,), (b,) = run_dirs(tmp_path / "a"), run_dirs(tmp_path / "b")
+    returns_a, returns_b = scalars(a)["charts/episodic_return"], scalars(b)["charts/episodic_return"]
+    assert len(returns_a) > 5 and returns_a == returns_b
+    model_a, model_b = torch.load(a / "model.pt", weights_only=False), torch.load(b / "model.pt", weights_only=False)
+    assert all(torch.equal(model_a["agent"][k], model_b["agent"][k]) for k in model_a["agent"])
+    other_seed = tmp_path / "c"
+    other_seed.mkdir()
+    assert_clean_exit(run_script("vsop_continuous", *flags, "--seed", "2", cwd=other_seed), 0)
+    assert scalars(run_dirs(other_seed)[0])["charts/episodic_return"] != returns_a
+
+
+def test_save_model_and_evaluate(tmp_path):
+    result = run_script("vsop_continuous", "--env-id", "InvertedPendulum-v4", "--total-timesteps", "512",
+                        "--save-model", "--eval-episodes", "2", *SHORT, cwd=tmp_path)
+    assert_clean_exit(result, 0)
+    (run_dir,) = run_dirs(tmp_path)
+    assert (run_dir / "model.pt").is_file()
+    evals = scalars(run_dir)["eval/episodic_return"]
+    assert len(evals) == 2 and "eval: mean episodic_return=" in result.stdout
+    # deterministic policy, frozen statistics: evaluating the saved model again gives the same returns
+    again = run_script("vsop_continuous", "--eval-only", "--resume", str(run_dir / "model.pt"), "--eval-episodes", "2",
+                       "--no-cuda", cwd=tmp_path)
+    assert_clean_exit(again, 0)
+    assert [v for _, v in scalars(run_dir)["eval/episodic_return"]][-2:] == [v for _, v in evals]
+    not_a_checkpoint = run_script("vsop_continuous", "--resume", str(run_dir / "model.pt"), "--no-cuda", cwd=tmp_path)
+    assert_clean_exit(not_a_checkpoint, 2)
+    assert "a saved model, not a checkpoint; evaluate it with --eval-only" in not_a_checkpoint.stderr
