@@ -293,7 +293,8 @@ def make_envs(args: Args, run_name: str, num_envs: int, video_prefix: str | None
         raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
     thunks = [make_env(args.env_id, i, run_name, args, video_prefix) for i in range(num_envs)]
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
-    return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP)
+    # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
+    return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
 
 
 # ---------------------------------------------------------------- network
@@ -351,26 +352,27 @@ class Agent(nn.Module):
         return self.critic(obs).squeeze(-1)
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Sample an action and its log-probability (a = mean + std * eps, so log pi needs no density object)."""
+        """Sample an action; also return the mean it was drawn around."""
         mean = self.actor_mean(obs)
-        eps = torch.randn_like(mean)
-        action = mean + self.actor_logstd.exp() * eps
-        logprob = (-0.5 * eps.square() - self.actor_logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
-        return action, logprob
+        return mean + self.actor_logstd.exp() * torch.randn_like(mean), mean
 
     def log_prob_entropy(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean = self.actor_mean(obs)
-        logstd = self.actor_logstd.expand_as(mean)
-        logprob = (-0.5 * ((action - mean) / logstd.exp()).square() - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
-        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + logstd).sum(-1)
+        logprob = gaussian_log_prob(action, self.actor_mean(obs), self.actor_logstd)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.actor_logstd).sum(-1).expand_as(logprob)
         return logprob, entropy
+
+
+def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, logstd: torch.Tensor) -> torch.Tensor:
+    """log N(action; mean, exp(logstd)^2), summed over the action dimensions."""
+    return (-0.5 * ((action - mean) / logstd.exp()).square() - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
 
 
 def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
     """AdamW with weight decay (1 - p) / (2 N): the Gaussian prior under which dropout is approximate
     Bayesian inference. N = inf means no prior, i.e. plain Adam."""
     weight_decay = (1 - args.dropout_rate) / (2 * args.num_weight_decay)
-    return torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=weight_decay)
+    return torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=weight_decay,
+                             fused=True)
 
 
 # ---------------------------------------------------------------- loss and advantages
@@ -431,15 +433,14 @@ def collect_rollout(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarr
     """Run num_steps steps in every env. With Thompson sampling the actor stays in training mode,
     so each step acts under a freshly sampled dropout mask."""
     T, E = args.num_steps, args.num_envs
-    obs = torch.zeros((T, E) + envs.single_observation_space.shape, device=device)
-    actions = torch.zeros((T, E) + envs.single_action_space.shape, device=device)
-    logprobs = torch.zeros((T, E), device=device)
+    obs, actions, means = [], [], []
     rewards, dones, terminated = np.zeros((T, E)), np.zeros((T, E)), np.zeros((T, E))
     final_obs = []
     for step in range(T):
-        obs[step] = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
-        action, logprobs[step] = agent.act(obs[step])
-        actions[step] = action
+        obs.append(torch.tensor(next_obs, dtype=torch.float32, device=device))  # a copy: envs reuse their buffer
+        action, mean = agent.act(obs[-1])
+        actions.append(action)
+        means.append(mean)
         next_obs, rewards[step], term, trunc, infos = envs.step(action.cpu().numpy())
         dones[step], terminated[step] = term | trunc, term
         if args.bootstrap_truncated:
@@ -448,7 +449,10 @@ def collect_rollout(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarr
             episode = infos["final_info"]["episode"]
             for e in np.flatnonzero(infos["final_info"]["_episode"]):
                 on_episode(step, float(episode["r"][e]), int(episode["l"][e]))
-    next_obs_t = torch.as_tensor(next_obs, dtype=torch.float32, device=device)
+    obs, actions = torch.stack(obs), torch.stack(actions)
+    # log-probabilities under the policy each action was sampled from, computed once for the whole rollout
+    logprobs = gaussian_log_prob(actions, torch.stack(means), agent.actor_logstd)
+    next_obs_t = torch.tensor(next_obs, dtype=torch.float32, device=device)
     return Batch(obs, actions, logprobs, rewards, dones, terminated, next_obs_t, final_obs), next_obs
 
 
@@ -483,21 +487,24 @@ def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advanta
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
     for _ in range(args.update_epochs):
+        # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
         perm = torch.randperm(batch_size, device=obs.device)
+        shuffled = [t[perm] for t in (obs, actions, advantages, returns, old_logprobs)]
         for start in range(0, batch_size, minibatch_size):
-            mb = perm[start: start + minibatch_size]
-            logprob, entropy = agent.log_prob_entropy(obs[mb], actions[mb])
-            value = agent.get_value(obs[mb])
-            loss, pg_loss, v_loss, entropy_loss = vsop_loss(logprob, entropy, value, advantages[mb], returns[mb], args)
+            mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
+                t[start: start + minibatch_size] for t in shuffled)
+            logprob, entropy = agent.log_prob_entropy(mb_obs, mb_actions)
+            value = agent.get_value(mb_obs)
+            loss, pg_loss, v_loss, entropy_loss = vsop_loss(logprob, entropy, value, mb_advantages, mb_returns, args)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
             if not (torch.isfinite(loss) and torch.isfinite(grad_norm)):
                 name = "loss" if not torch.isfinite(loss) else "gradient norm"
                 raise Diverged(f"non-finite {name} at iteration {iteration}")
             optimizer.step()
     with torch.no_grad():
-        logratio = logprob - old_logprobs[mb]
+        logratio = logprob - mb_old_logprobs
         approx_kl = ((logratio.exp() - 1) - logratio).mean()
     return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy_loss, "approx_kl": approx_kl}
 

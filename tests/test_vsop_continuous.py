@@ -190,8 +190,10 @@ def test_log_prob_and_entropy_match_torch_normal():
     assert torch.allclose(logprob, dist.log_prob(action).sum(-1), atol=1e-5)
     assert torch.allclose(entropy, dist.entropy().sum(-1), atol=1e-5)
     torch.manual_seed(1)
-    sampled, sampled_logprob = agent.act(obs)
-    assert torch.allclose(sampled_logprob, dist.log_prob(sampled).sum(-1), atol=1e-5)
+    sampled, mean = agent.act(obs)
+    assert torch.allclose(mean, dist.mean)
+    assert torch.allclose(vsop.gaussian_log_prob(sampled, mean, agent.actor_logstd), dist.log_prob(sampled).sum(-1),
+                          atol=1e-5)
 
 
 def test_thompson_sampling_uses_a_fresh_mask_per_action():
