@@ -20,6 +20,7 @@ import collections
 import copy
 import dataclasses
 import difflib
+import importlib.util
 import math
 import os
 import random
@@ -251,26 +252,26 @@ def validate_args(args: Args) -> None:
 # ---------------------------------------------------------------- environments
 
 
-def make_env(env_id: str, idx: int, run_name: str, args: Args, video_prefix: str | None = None):
+def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
     """A thunk building one env; the wrappers live inside each env so that every env keeps its own statistics.
 
     Episode statistics sit beneath the normalisation, so logged returns are the environment's raw returns.
+    Evaluation envs record every evaluation episode (training envs: env 0, at gymnasium's capped-cubic
+    schedule) and do not scale rewards.
     """
 
     def thunk():
-        env = gym.make(env_id, render_mode="rgb_array") if video_prefix else gym.make(env_id)
+        env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
         env = gym.wrappers.FlattenObservation(env)
         env = gym.wrappers.RecordEpisodeStatistics(env)
-        if video_prefix and idx == 0:
-            env = gym.wrappers.RecordVideo(
-                env, f"videos/{run_name}", name_prefix=video_prefix,
-                episode_trigger=(lambda e: True) if video_prefix == "eval" else None,
-            )
+        if video_dir and idx == 0:
+            record = (lambda episode: episode < args.eval_episodes) if evaluation else None  # None: capped cubic
+            env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=record)
         env = gym.wrappers.ClipAction(env)
         if args.norm_obs:
             env = gym.wrappers.NormalizeObservation(env)
             env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)
-        if args.norm_reward and video_prefix != "eval":
+        if args.norm_reward and not evaluation:
             env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
             env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
         return env
@@ -278,12 +279,12 @@ def make_env(env_id: str, idx: int, run_name: str, args: Args, video_prefix: str
     return thunk
 
 
-def make_envs(args: Args, run_name: str, num_envs: int, video_prefix: str | None = None) -> gym.vector.VectorEnv:
+def make_envs(args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False) -> gym.vector.VectorEnv:
     """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
     try:
         probe = gym.make(args.env_id)
-    except gym.error.Error as e:
-        raise UsageError(f"cannot make environment {args.env_id!r}: {e}") from None
+    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
+        raise UsageError(f"cannot make environment {args.env_id!r}: {type(e).__name__}: {e}") from None
     spaces = probe.observation_space, probe.action_space
     probe.close()
     if not isinstance(spaces[1], gym.spaces.Box):
@@ -291,10 +292,29 @@ def make_envs(args: Args, run_name: str, num_envs: int, video_prefix: str | None
     leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
     if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
         raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
-    thunks = [make_env(args.env_id, i, run_name, args, video_prefix) for i in range(num_envs)]
+    if video_dir:
+        check_rendering(args.env_id)
+    thunks = [make_env(args.env_id, i, args, video_dir, evaluation) for i in range(num_envs)]
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
     return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
+
+
+def check_rendering(env_id: str) -> None:
+    """Render one frame now, so that a missing renderer is an error before training, not after it."""
+    if importlib.util.find_spec("moviepy") is None:
+        raise UsageError("--capture-video needs moviepy: pip install moviepy")
+    # torch's optimisers load triton lazily; its LLVM must be loaded before Mesa's EGL loads its own LLVM,
+    # or the process crashes when the optimiser is built
+    import torch._dynamo  # noqa: F401
+    try:
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        env.render()
+        env.close()
+    except Exception as e:
+        raise UsageError(f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                         f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa") from None
 
 
 # ---------------------------------------------------------------- network
@@ -583,30 +603,24 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
 # ---------------------------------------------------------------- evaluation
 
 
-def evaluate(agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device) -> list[float]:
+def evaluate(agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device,
+             global_step: int) -> list[float]:
     """Returns of eval_episodes deterministic episodes: the Gaussian mean, dropout off, normalisation frozen."""
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")
-    envs = make_envs(dataclasses.replace(args, async_envs=False), run_name, 1, "eval" if args.capture_video else None)
+    video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
+    envs = make_envs(dataclasses.replace(args, async_envs=False), 1, video_dir, evaluation=True)
     set_env_statistics(envs, {k: v for k, v in env_stats.items() if k == "obs_rms"})
     if args.norm_obs:
         envs.set_attr("update_running_mean", [False])
     agent.eval()
     returns = []
-    try:
-        obs, _ = envs.reset(seed=args.seed + 10_000)
-        while len(returns) < args.eval_episodes:
-            with torch.inference_mode():
-                action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
-            obs, _, _, _, infos = envs.step(action.cpu().numpy())
-            if "final_info" in infos and "episode" in infos["final_info"]:
-                returns.append(float(infos["final_info"]["episode"]["r"][0]))
-    except Exception as e:
-        if args.capture_video and ("GL" in str(e) or "EGL" in type(e).__name__ or "render" in str(e).lower()):
-            raise UsageError(f"cannot render video ({e}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa") from None
-        raise
-    finally:
-        envs.close()
+    obs, _ = envs.reset(seed=args.seed + 10_000)
+    while len(returns) < args.eval_episodes:
+        with torch.inference_mode():
+            action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
+        obs, _, _, _, infos = envs.step(action.cpu().numpy())
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns.append(float(infos["final_info"]["episode"]["r"][0]))
+    envs.close()
     return returns
 
 
@@ -627,6 +641,15 @@ def new_run_name(args: Args) -> str:
     while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
         stamp += 1
     return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+
+
+def new_video_dir(run_name: str, kind: str, global_step: int) -> str:
+    """videos/{run_name}/{kind}-{global_step}, never an existing folder: a resumed run keeps its earlier videos."""
+    path, n = Path("videos", run_name, f"{kind}-{global_step}"), 1
+    while path.exists():
+        n += 1
+        path = Path("videos", run_name, f"{kind}-{global_step}-{n}")
+    return str(path)
 
 
 class StopRequest:
@@ -702,7 +725,10 @@ def main(args: Args) -> None:
     if args.capture_video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
 
-    envs = make_envs(args, run_name, args.num_envs, "train" if args.capture_video and not args.eval_only else None)
+    video_dir = None
+    if args.capture_video and not args.eval_only:
+        video_dir = new_video_dir(run_name, "train", checkpoint["global_step"] if checkpoint else 0)
+    envs = make_envs(args, args.num_envs, video_dir)
     agent = Agent(int(np.prod(envs.single_observation_space.shape)),
                   int(np.prod(envs.single_action_space.shape)), args).to(device)
     optimizer = make_optimizer(agent, args)
@@ -815,7 +841,7 @@ def run_evaluation(agent: Agent, args: Args, run_name: str, run_dir: Path, env_s
                    device: torch.device, global_step: int) -> None:
     if not args.eval_episodes:
         raise UsageError("--eval-only needs --eval-episodes N with N > 0")
-    returns = evaluate(agent, args, run_name, env_stats, device)
+    returns = evaluate(agent, args, run_name, env_stats, device, global_step)
     with SummaryWriter(str(run_dir)) as writer:
         for episode, episodic_return in enumerate(returns):
             writer.add_scalar("eval/episodic_return", episodic_return, global_step + episode)

@@ -227,7 +227,7 @@ def test_gae_hand_computed_with_a_done_in_the_middle():
 
 def rollout(env_id, **overrides):
     args = make_args(env_id=env_id, num_steps=8, **overrides)
-    envs = vsop.make_envs(args, "test", args.num_envs)
+    envs = vsop.make_envs(args, args.num_envs)
     agent = vsop.Agent(1, 1, args)
     next_obs, _ = envs.reset(seed=0)
     episodes = []

@@ -118,7 +118,7 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
 
     # the state right after loading equals the checkpoint's
     args = vsop.dataclasses.replace(vsop.Args(**{**stopped["args"], "progress": False}))
-    envs = vsop.make_envs(args, "check", args.num_envs)
+    envs = vsop.make_envs(args, args.num_envs)
     agent = vsop.Agent(11, 3, args)
     optimizer = vsop.make_optimizer(agent, args)
     vsop.restore_checkpoint(stopped, agent, optimizer, envs)
@@ -174,3 +174,32 @@ def test_save_model_and_evaluate(tmp_path):
     not_a_checkpoint = run_script("vsop_continuous", "--resume", str(run_dir / "model.pt"), "--no-cuda", cwd=tmp_path)
     assert_clean_exit(not_a_checkpoint, 2)
     assert "a saved model, not a checkpoint; evaluate it with --eval-only" in not_a_checkpoint.stderr
+
+
+def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
+    result = run_script("vsop_continuous", "--env-id", "InvertedPendulum-v4", "--total-timesteps", "256",
+                        "--capture-video", "--eval-episodes", "2", *SHORT, cwd=tmp_path)
+    assert_clean_exit(result, 0)
+    (run_dir,) = run_dirs(tmp_path)
+    videos = tmp_path / "videos" / run_dir.name
+    assert sorted(p.name for p in (videos / "eval-256").iterdir()) == ["rl-video-episode-0.mp4",
+                                                                     "rl-video-episode-1.mp4"]
+    assert (videos / "train-0" / "rl-video-episode-0.mp4").stat().st_size > 1000
+
+
+def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "glfw")  # no display here: glfw cannot make a context
+    result = run_script("vsop_continuous", "--env-id", "InvertedPendulum-v4", "--capture-video", "--no-cuda",
+                        cwd=tmp_path)
+    assert_clean_exit(result, 2)
+    assert ("vsop_continuous.py: error: cannot render InvertedPendulum-v4 with MUJOCO_GL=glfw (FatalError); "
+            "set MUJOCO_GL=egl or MUJOCO_GL=osmesa") in result.stderr
+
+
+def test_progress_bar_or_plain_lines(tmp_path):
+    flags = ["--env-id", "InvertedPendulum-v4", "--total-timesteps", "512", *SHORT[:-1]]
+    plain = run_script("vsop_continuous", *flags, "--no-progress", cwd=tmp_path)
+    assert "iteration 2/2, global_step=512, SPS=" in plain.stdout and "ETA=" in plain.stdout
+    bar = run_script("vsop_continuous", *flags, "--progress", cwd=tmp_path)
+    assert_clean_exit(bar, 0)
+    assert "512/512" in bar.stdout and "mean_return=" in bar.stdout and "iteration 2/2" not in bar.stdout
