@@ -1,0 +1,1 @@
+"""Benchmark tooling: run grids of training runs, report on them, and time the scripts."""

@@ -1,0 +1,224 @@
+"""Helpers shared by the benchmark tools (run.py, report.py, sps.py, sps_vs_sb3.py).
+
+Nothing here imports torch, tensorboard or ray at module level, so that the
+tools start quickly and `run.py --dry-run` works without them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+# Files a run folder holds: written by torch.utils.tensorboard.SummaryWriter.
+EVENT_FILE_PREFIX = "events.out.tfevents."
+RETURN_TAG = "charts/episodic_return"
+SPS_TAG = "charts/SPS"
+# run.py's bookkeeping inside a runs/ folder.
+LEDGER_NAME = "benchmark_ledger.jsonl"
+LOG_DIR_NAME = "benchmark_logs"
+# Flags the grid tools set themselves; a user passing them as extra arguments is a mistake.
+GRID_FLAGS = ("--env-id", "--seed", "--exp-name", "--config")
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported as one line on stderr with exit code 2."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with the module docstring as help, and errors as one line with exit code 2."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        raise UsageError(message)
+
+
+def exit_on_usage_error(main):
+    """Wrap a `main(argv) -> int` so that a UsageError becomes `error: ...` and exit code 2."""
+
+    def wrapped(argv: list[str] | None = None) -> int:
+        try:
+            return main(argv)
+        except UsageError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+
+    wrapped.__doc__ = main.__doc__
+    return wrapped
+
+
+def warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def split_extra_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """Split `[tool args] -- [args for every child]` at the first `--`."""
+    if "--" in argv:
+        i = argv.index("--")
+        return argv[:i], argv[i + 1 :]
+    return argv, []
+
+
+def check_extra_args(extra: list[str]) -> None:
+    for arg in extra:
+        flag = arg.split("=", 1)[0]
+        if flag in GRID_FLAGS:
+            raise UsageError(f"{flag} is set by the tool for each run; leave it out of the extra arguments")
+
+
+def require_file(path: str | Path, what: str) -> Path:
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{what} not found: {path}")
+    return p.resolve()
+
+
+def absolutize_path_args(args: list[str], base: Path | None = None) -> list[str]:
+    """Make arguments that name existing files absolute, so a child can run in another cwd.
+
+    Only tokens that look like paths (contain a separator or a file suffix) are
+    touched, in both `--flag PATH` and `--flag=PATH` forms.
+    """
+    base = base or Path.cwd()
+
+    def fix(token: str) -> str:
+        if token.startswith("-") or not ("/" in token or Path(token).suffix):
+            return token
+        p = base / token
+        return str(p.resolve()) if p.exists() else token
+
+    out = []
+    for arg in args:
+        if arg.startswith("--") and "=" in arg:
+            flag, value = arg.split("=", 1)
+            out.append(f"{flag}={fix(value)}")
+        else:
+            out.append(fix(arg))
+    return out
+
+
+def child_env(threads: int, base: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for a training child: `threads` > 0 caps the BLAS/OpenMP thread pools.
+
+    torch reads OMP_NUM_THREADS at start-up for its intra-op pool, so one
+    variable per library is enough; nothing in the scripts has to cooperate.
+    """
+    env = dict(os.environ if base is None else base)
+    if threads > 0:
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+            env[var] = str(threads)
+    # Children print `global_step=...` lines; unbuffered output keeps the log current.
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def shell_join(cmd: list[str]) -> str:
+    return shlex.join(cmd)
+
+
+# ----------------------------------------------------------------------------- run folders
+
+_RUN_NAME = re.compile(r"^(?P<env_id>.+?)__(?P<exp_name>.+)__(?P<seed>-?\d+)__(?P<time>\d+)$")
+
+
+@dataclass(frozen=True)
+class RunName:
+    env_id: str
+    exp_name: str
+    seed: int
+    time: int
+
+    @property
+    def folder(self) -> str:
+        return f"{self.env_id}__{self.exp_name}__{self.seed}__{self.time}"
+
+
+def parse_run_name(name: str) -> RunName | None:
+    """Parse `{env_id}__{exp_name}__{seed}__{unix_time}`; env ids contain no `__`."""
+    m = _RUN_NAME.match(name)
+    if not m:
+        return None
+    return RunName(m["env_id"], m["exp_name"], int(m["seed"]), int(m["time"]))
+
+
+def has_event_files(folder: Path) -> bool:
+    try:
+        return any(p.name.startswith(EVENT_FILE_PREFIX) and p.is_file() for p in folder.iterdir())
+    except OSError:
+        return False
+
+
+def find_run_folder(runs_dir: Path, env_id: str, exp_name: str, seed: int, not_before: float) -> Path | None:
+    """The newest run folder for (env_id, exp_name, seed) created at or after `not_before`."""
+    best: tuple[int, Path] | None = None
+    if not runs_dir.is_dir():
+        return None
+    for p in runs_dir.iterdir():
+        name = parse_run_name(p.name)
+        if name is None or not p.is_dir():
+            continue
+        if (name.env_id, name.exp_name, name.seed) != (env_id, exp_name, seed):
+            continue
+        # The folder's time is int(time.time()) in the child, so allow the truncation.
+        if name.time + 1 < not_before:
+            continue
+        if best is None or name.time > best[0]:
+            best = (name.time, p)
+    return best[1] if best else None
+
+
+def read_ledger(path: Path) -> dict[str, dict]:
+    """run.py's ledger: the last record of each run key. Unreadable lines (an interrupted write) are ignored."""
+    last: dict[str, dict] = {}
+    if not path.exists():
+        return last
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+            last[record["key"]] = record
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    return last
+
+
+def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[int, float, float]]]:
+    """All points of the given scalar tags in a run folder: {tag: [(step, wall_time, value), ...]}.
+
+    Several event files in one folder (a resumed run) are merged; points are
+    sorted by step. Tags that the run never wrote map to an empty list.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out: dict[str, list[tuple[int, float, float]]] = {tag: [] for tag in tags}
+    files = sorted(p for p in run_dir.iterdir() if p.name.startswith(EVENT_FILE_PREFIX))
+    for f in files:
+        # size_guidance 0 keeps every point instead of tensorboard's default reservoir sample.
+        acc = EventAccumulator(str(f), size_guidance={"scalars": 0})
+        acc.Reload()
+        available = set(acc.Tags().get("scalars", []))
+        for tag in tags:
+            if tag in available:
+                out[tag].extend((e.step, e.wall_time, float(e.value)) for e in acc.Scalars(tag))
+    for tag in tags:
+        out[tag].sort(key=lambda point: (point[0], point[1]))
+    return out
+
+
+def safe_filename(text: str) -> str:
+    """Env ids such as `ALE/Pong-v5` or `procgen:coinrun` made safe as a file name."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text)
+
+
+def refuse_overwrite(paths: list[Path], flag: str = "--overwrite") -> None:
+    existing = [str(p) for p in paths if p.exists()]
+    if existing:
+        shown = ", ".join(existing[:3]) + (" ..." if len(existing) > 3 else "")
+        raise UsageError(f"would overwrite {shown}; pass {flag} to allow it")
