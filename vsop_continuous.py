@@ -22,6 +22,7 @@ import dataclasses
 import difflib
 import importlib.util
 import math
+import multiprocessing
 import os
 import random
 import signal
@@ -261,6 +262,11 @@ def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, ev
     """
 
     def thunk():
+        if multiprocessing.parent_process() is not None:
+            # an AsyncVectorEnv worker: leave Ctrl-C and SIGTERM to the main process, which stops the run
+            # at the end of the iteration and then closes the workers
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
         env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
         env = gym.wrappers.FlattenObservation(env)
         env = gym.wrappers.RecordEpisodeStatistics(env)
@@ -498,9 +504,23 @@ def posterior_values(agent: Agent, batch: Batch, args: Args) -> tuple[np.ndarray
     return values, next_values
 
 
+def rollout_and_advantages(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args,
+                           device: torch.device, on_episode) -> tuple[Batch, np.ndarray, np.ndarray, np.ndarray]:
+    """Collect a rollout and its GAE advantages; returns the batch, its values, advantages and the next obs."""
+    agent.train(args.thompson)
+    # The parameters are fixed during a rollout, so each normalised weight is computed once (one power
+    # iteration) and shared by every step and by the value samples.
+    with torch.inference_mode(), parametrize.cached():
+        batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
+        values, next_values = posterior_values(agent, batch, args)
+    advantages = gae(batch.rewards, values, next_values, batch.dones, args.gamma, args.gae_lambda)
+    return batch, values, advantages, next_obs
+
+
 def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advantages: torch.Tensor,
            returns: torch.Tensor, args: Args, iteration: int) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient."""
+    agent.train()
     obs = batch.obs.reshape(-1, batch.obs.shape[-1])
     actions = batch.actions.reshape(-1, batch.actions.shape[-1])
     old_logprobs, advantages, returns = batch.logprobs.reshape(-1), advantages.reshape(-1), returns.reshape(-1)
@@ -653,18 +673,28 @@ def new_video_dir(run_name: str, kind: str, global_step: int) -> str:
 
 
 class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration."""
+    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
+
+    A second signal a second or more later stops at once; one sooner is the same request delivered twice
+    (a launcher such as `uv run` forwards the signal that the process group already received).
+    """
 
     def __init__(self):
-        self.requested = False
+        self.requested_at = None
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
     def _handle(self, signum, frame):
-        if self.requested:  # a second signal stops at once
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
+            print(f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
+                  file=sys.stderr, flush=True)
+        elif time.monotonic() - self.requested_at > 1.0:
             raise KeyboardInterrupt
-        self.requested = True
-        print(f"\n{signal.Signals(signum).name}: stopping after this iteration", file=sys.stderr)
 
 
 class Progress:
@@ -783,16 +813,10 @@ def main(args: Args) -> None:
             last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
             if args.anneal_lr:
                 optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-            agent.train(args.thompson)
-            # The parameters are fixed during a rollout, so each normalised weight is computed once (one
-            # power iteration) and shared by every step and by the value samples.
-            with torch.inference_mode(), parametrize.cached():
-                batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
-                values, next_values = posterior_values(agent, batch, args)
+            batch, values, advantages, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device,
+                                                                         on_episode)
             global_step += batch_size
-            advantages = gae(batch.rewards, values, next_values, batch.dones, args.gamma, args.gae_lambda)
             returns = advantages + values
-            agent.train()
             stats = update(agent, optimizer, batch, torch.as_tensor(advantages, dtype=torch.float32, device=device),
                            torch.as_tensor(returns, dtype=torch.float32, device=device), args, iteration)
             if not all(torch.isfinite(p).all() for p in agent.parameters()):
@@ -858,3 +882,6 @@ if __name__ == "__main__":
     except Diverged as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(3)
+    except KeyboardInterrupt:
+        print(f"{SCRIPT}.py: interrupted; the last checkpoint written is kept", file=sys.stderr)
+        sys.exit(130)

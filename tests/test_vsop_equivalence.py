@@ -1,0 +1,157 @@
+"""The optimised training iteration of vsop_continuous.py against a plain version of the same computation.
+
+The plain version below is written the obvious way: per-step tensor writes, torch.distributions.Normal,
+a CleanRL-style GAE loop, per-minibatch index gathers, the default (unfused) AdamW and gradient clipping.
+It consumes the random number generator in the same order (per rollout step: the two dropout masks of the
+actor, then the action noise; then the critic's masks for the value samples; per epoch: the permutation,
+then per minibatch the actor's and the critic's masks), so that both compute one and the same iteration.
+The method's own choices are spelled out: the normalised weights of a rollout come from one power
+iteration at its start; every forward pass of the update does one power iteration.
+"""
+
+import copy
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from tests.harness import load_script
+
+vsop = load_script("vsop_continuous")
+
+
+def plain_mlp_forward(x, layers, dropout_rate, train):
+    """Two hidden layers (activation, then one dropout mask for the whole batch) and a linear output."""
+    for i, (weight, bias) in enumerate(layers):
+        x = F.linear(x, weight, bias)
+        if i < len(layers) - 1:
+            x = torch.relu(x)
+            if train and dropout_rate > 0:
+                mask = torch.empty(x.shape[-1]).bernoulli_(1 - dropout_rate)
+                x = x * (mask / (1 - dropout_rate))
+    return x
+
+
+def linears(net):
+    return [m for m in net if isinstance(m, torch.nn.Linear)]
+
+
+def frozen_layers(net):
+    """(W / sigma, b) per layer; reading a spectrally normalised weight in train mode runs one power iteration."""
+    return [(m.weight.detach().clone(), m.bias.detach().clone()) for m in linears(net)]
+
+
+def plain_gae(rewards, values, next_values, dones, gamma, lam):
+    advantages = np.zeros_like(rewards)
+    lastgaelam = 0.0
+    for t in reversed(range(len(rewards))):
+        nonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        lastgaelam = delta + gamma * lam * nonterminal * lastgaelam
+        advantages[t] = lastgaelam
+    return advantages
+
+
+def plain_iteration(agent, args, seed):
+    envs = gym.vector.SyncVectorEnv([vsop.make_env(args.env_id, i, args) for i in range(args.num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    next_obs, _ = envs.reset(seed=seed)
+    T, E = args.num_steps, args.num_envs
+    obs = torch.zeros((T, E, envs.single_observation_space.shape[0]))
+    actions = torch.zeros((T, E, envs.single_action_space.shape[0]))
+    logprobs = torch.zeros((T, E))
+    rewards, dones = np.zeros((T, E)), np.zeros((T, E))
+    agent.train()
+    actor_layers = frozen_layers(agent.actor_mean)  # one power iteration per layer for the whole rollout
+    std = agent.actor_logstd.detach().exp()
+    with torch.no_grad():
+        for t in range(T):
+            obs[t] = torch.tensor(next_obs, dtype=torch.float32)
+            mean = plain_mlp_forward(obs[t], actor_layers, args.dropout_rate, train=True)
+            dist = torch.distributions.Normal(mean, std)
+            action = mean + std * torch.randn_like(mean)
+            actions[t], logprobs[t] = action, dist.log_prob(action).sum(-1)
+            next_obs, reward, term, trunc, _ = envs.step(action.numpy())
+            rewards[t], dones[t] = reward, np.logical_or(term, trunc)
+        critic_layers = frozen_layers(agent.critic)
+        all_obs = torch.cat([obs.reshape(T * E, -1), torch.tensor(next_obs, dtype=torch.float32)])
+        v = plain_mlp_forward(all_obs, critic_layers, args.dropout_rate, train=True).squeeze(-1).numpy()
+    envs.close()
+    values = v[: T * E].reshape(T, E)
+    next_values = np.concatenate([values[1:], v[None, T * E:]]) * (1.0 - dones)
+    advantages = plain_gae(rewards, values, next_values, dones, args.gamma, args.gae_lambda)
+    returns = advantages + values
+
+    optimizer = torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps,
+                                  weight_decay=(1 - args.dropout_rate) / (2 * args.num_weight_decay))
+    b_obs, b_actions = obs.reshape(T * E, -1), actions.reshape(T * E, -1)
+    b_logprobs = logprobs.reshape(-1)
+    b_adv = torch.tensor(advantages, dtype=torch.float32).reshape(-1)
+    b_ret = torch.tensor(returns, dtype=torch.float32).reshape(-1)
+    minibatch_size = T * E // args.num_minibatches
+    losses = []
+    for _ in range(args.update_epochs):
+        perm = torch.randperm(T * E)
+        for start in range(0, T * E, minibatch_size):
+            mb = perm[start: start + minibatch_size]
+            dist = torch.distributions.Normal(agent.actor_mean(b_obs[mb]), agent.actor_logstd.exp())
+            newlogprob = dist.log_prob(b_actions[mb]).sum(-1)
+            entropy = dist.entropy().sum(-1)
+            newvalue = agent.critic(b_obs[mb]).squeeze(-1)
+            pg_loss = -(F.relu(b_adv[mb]) * newlogprob).mean()
+            v_loss = 0.5 * ((newvalue - b_ret[mb]) ** 2).mean()
+            loss = pg_loss - args.ent_coef * entropy.mean() + args.vf_coef * v_loss
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+            losses.append((pg_loss.item(), v_loss.item()))
+    with torch.no_grad():
+        logratio = newlogprob - b_logprobs[mb]
+        approx_kl = ((logratio.exp() - 1) - logratio).mean().item()
+    return {"obs": b_obs, "logprobs": b_logprobs, "advantages": advantages, "losses": losses[-1],
+            "approx_kl": approx_kl}
+
+
+def optimised_iteration(agent, args, seed):
+    envs = vsop.make_envs(args, args.num_envs)
+    next_obs, _ = envs.reset(seed=seed)
+    optimizer = vsop.make_optimizer(agent, args)
+    batch, values, advantages, _ = vsop.rollout_and_advantages(agent, envs, next_obs, args, torch.device("cpu"),
+                                                               lambda *episode: None)
+    stats = vsop.update(agent, optimizer, batch, torch.as_tensor(advantages, dtype=torch.float32),
+                        torch.as_tensor(advantages + values, dtype=torch.float32), args, 1)
+    envs.close()
+    return {"obs": batch.obs.reshape(-1, batch.obs.shape[-1]), "logprobs": batch.logprobs.reshape(-1),
+            "advantages": advantages, "losses": (stats["policy_loss"].item(), stats["value_loss"].item()),
+            "approx_kl": stats["approx_kl"].item()}
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_optimised_iteration_equals_plain_iteration(num_envs):
+    args = dataclasses.replace(vsop.Args(progress=False, cuda=False), env_id="Hopper-v4", num_envs=num_envs,
+                               num_steps=128, num_minibatches=4, update_epochs=2)
+    torch.manual_seed(3)
+    agent = vsop.Agent(11, 3, args)
+    plain_agent = vsop.Agent(11, 3, args)
+    plain_agent.load_state_dict(agent.state_dict())
+    initial = copy.deepcopy(agent.state_dict())
+
+    torch.manual_seed(11)
+    fast = optimised_iteration(agent, args, seed=5)
+    torch.manual_seed(11)
+    plain = plain_iteration(plain_agent, args, seed=5)
+
+    assert torch.allclose(fast["obs"], plain["obs"], atol=1e-5)  # the same actions were taken, step by step
+    assert torch.allclose(fast["logprobs"], plain["logprobs"], atol=1e-5)
+    assert np.allclose(fast["advantages"], plain["advantages"], atol=1e-5)
+    assert fast["losses"] == pytest.approx(plain["losses"], rel=1e-4, abs=1e-6)
+    assert fast["approx_kl"] == pytest.approx(plain["approx_kl"], rel=1e-3, abs=1e-7)
+    fast_state, plain_state = agent.state_dict(), plain_agent.state_dict()
+    assert fast_state.keys() == plain_state.keys()
+    for name in fast_state:  # weights, biases, log-std and the power-iteration vectors u, v
+        assert torch.allclose(fast_state[name], plain_state[name], rtol=1e-4, atol=1e-6), name
+    assert all(not torch.allclose(initial[n], fast_state[n]) for n in fast_state if "original" in n)  # it learned
