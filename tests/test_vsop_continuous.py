@@ -276,3 +276,16 @@ def test_advantage_samples_average_posterior_value_samples():
         values, _ = vsop.posterior_values(agent, batch, dataclasses.replace(args, num_advantage_samples=3))
     assert not torch.equal(samples[0], samples[1])
     assert values[:, 0] == pytest.approx(torch.stack(samples).mean(0)[:8].numpy())
+
+
+def test_evaluation_envs_freeze_observation_statistics_and_keep_raw_rewards():
+    args = make_args(env_id="Hopper-v4", eval_episodes=1)
+    envs = vsop.make_envs(args, 1, None, evaluation=True)
+    envs.set_attr("update_running_mean", [False])
+    count = envs.get_attr("obs_rms")[0].count
+    envs.reset(seed=0)
+    _, reward, _, _, _ = envs.step(np.zeros((1, 3), np.float32))
+    assert envs.get_attr("obs_rms")[0].count == count
+    with pytest.raises(AttributeError):
+        envs.get_attr("return_rms")  # no reward scaling in evaluation
+    envs.close()
