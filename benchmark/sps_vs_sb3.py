@@ -51,15 +51,10 @@ def build_variants(vsop_variants: list[str], with_sb3: bool, threads: int = 1) -
     if with_sb3:
         variants.append(Variant("sb3_ppo", SB3_PPO, common))
     for flags in vsop_variants:
-        try:
-            tokens = shlex.split(flags)
-        except ValueError as e:
-            raise UsageError(f"cannot parse --vsop-variants entry {flags!r}: {e}") from None
-        if not tokens:
+        if not flags.strip():
             raise UsageError("empty --vsop-variants entry")
         # Variant.parse checks the flags and makes file arguments absolute.
-        parsed = Variant.parse(shlex.join([str(VSOP), *common, *tokens]), label=f"vsop {flags}")
-        variants.append(parsed)
+        variants.append(Variant.parse(f"{shlex.quote(str(VSOP))} {shlex.join(common)} {flags}", label=f"vsop {flags}"))
     if len({v.label for v in variants}) != len(variants):
         raise UsageError("two --vsop-variants entries are the same")
     return variants

@@ -59,20 +59,13 @@ def grid_dir(tmp_path: Path) -> Path:
     return tmp_path
 
 
-GRID = [
-    "--scripts",
-    "train.py",
-    "--configs",
-    "fast.toml",
-    "slow.toml",
-    "--env-ids",
-    "Toy-v0",
-    "--seeds",
-    "1",
-    "2",
-    "--workers",
-    "2",
-]
+def grid(*configs: str, seeds: tuple[str, ...] = ("1", "2")) -> list[str]:
+    """The stand-in script on one env for each config and seed, 2 workers."""
+    return ["--scripts", "train.py", "--configs", *configs, "--env-ids", "Toy-v0", "--seeds", *seeds,
+            "--workers", "2"]
+
+
+GRID = grid("fast.toml", "slow.toml")
 
 
 def test_grid_runs_once_then_skips(grid_dir: Path):
@@ -116,21 +109,8 @@ def test_grid_runs_once_then_skips(grid_dir: Path):
 
 
 def test_failed_runs_reported_others_finish(grid_dir: Path):
-    grid = [
-        "--scripts",
-        "train.py",
-        "--configs",
-        "broken.toml",
-        "fast.toml",
-        "--env-ids",
-        "Toy-v0",
-        "--seeds",
-        "1",
-        "2",
-        "--workers",
-        "2",
-    ]
-    result = run_tool(*grid, cwd=grid_dir)
+    broken_grid = grid("broken.toml", "fast.toml")
+    result = run_tool(*broken_grid, cwd=grid_dir)
     assert result.returncode == 1
     assert "2 of 4 runs failed" in result.stderr
     records = {(r["exp_name"], r["seed"]): r for r in ledger(grid_dir)}
@@ -148,7 +128,7 @@ def test_failed_runs_reported_others_finish(grid_dir: Path):
     assert "finished 2, running 0, failed 2, total 4" in result.stdout
 
     # Only the failed runs are tried again.
-    again = run_tool(*grid, cwd=grid_dir)
+    again = run_tool(*broken_grid, cwd=grid_dir)
     assert again.returncode == 1
     assert "skipping 2 of 4 runs that already finished" in again.stdout
     assert "[2/2]" in again.stdout and "fast seed" not in again.stdout
@@ -205,20 +185,8 @@ def test_dry_run_starts_nothing(grid_dir: Path):
 
 def test_ray_local(grid_dir: Path):
     pytest.importorskip("ray", reason="the Ray path needs the 'ray' extra")
-    grid = [
-        "--scripts",
-        "train.py",
-        "--configs",
-        "fast.toml",
-        "broken.toml",
-        "--env-ids",
-        "Toy-v0",
-        "--seeds",
-        "1",
-        "--workers",
-        "2",
-    ]
-    result = run_tool(*grid, "--ray-address", "local", "--", "--total-timesteps", "200", cwd=grid_dir, timeout=180)
+    ray_grid = grid("fast.toml", "broken.toml", seeds=("1",))
+    result = run_tool(*ray_grid, "--ray-address", "local", "--", "--total-timesteps", "200", cwd=grid_dir, timeout=180)
     assert result.returncode == 1, result.stderr
     assert "on Ray (local)" in result.stdout
     records = {r["exp_name"]: r for r in ledger(grid_dir)}
@@ -231,8 +199,6 @@ def test_ray_local(grid_dir: Path):
 def test_real_vsop_runs_and_report(tmp_path: Path):
     script = ROOT / "vsop_continuous.py"
     configs = [ROOT / "configs" / "mujoco" / f"{n}.toml" for n in ("vsop", "vsop_no_relu")]
-    if not script.exists() or not all(c.exists() for c in configs):
-        pytest.skip("vsop_continuous.py and its configs are not in the repository yet")
     pytest.importorskip("rliable", reason="the report half needs the 'benchmark' extra")
     short = [
         "--total-timesteps",
