@@ -45,6 +45,7 @@ from gymnasium.vector import AutoresetMode
 from torch.nn.utils import parametrize
 from torch.nn.utils.parametrizations import spectral_norm
 from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 SCRIPT = Path(__file__).stem
 
@@ -705,8 +706,6 @@ class Progress:
         self.returns = collections.deque(maxlen=20)
         self.bar = None
         if args.progress:
-            from tqdm import tqdm
-
             self.bar = tqdm(total=num_iterations * self.batch_size, initial=global_step, unit="step",
                             dynamic_ncols=True, file=sys.stdout)
 
@@ -736,13 +735,12 @@ class Progress:
 
 def main(args: Args) -> None:
     validate_args(args)
-    checkpoint = None
     if args.resume is not None:
         checkpoint_path, checkpoint = load_checkpoint(args.resume)
-        run_name = checkpoint_path.parent.name
+        run_dir = checkpoint_path.parent
     else:
-        run_name = new_run_name(args)
-    run_dir = Path("runs", run_name) if checkpoint is None else checkpoint_path.parent
+        checkpoint, run_dir = None, Path("runs", new_run_name(args))
+    run_name = run_dir.name
     batch_size = args.num_envs * args.num_steps
     num_iterations = args.total_timesteps // batch_size
 
