@@ -17,6 +17,7 @@ Usage:
 """
 
 import collections
+import contextlib
 import copy
 import dataclasses
 import difflib
@@ -25,6 +26,7 @@ import math
 import multiprocessing
 import os
 import random
+import shutil
 import signal
 import sys
 import time
@@ -42,8 +44,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from gymnasium.vector import AutoresetMode
-from torch.nn.utils import parametrize
-from torch.nn.utils.parametrizations import spectral_norm
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -64,6 +64,8 @@ class Args:
     """use CUDA when it is available"""
     torch_threads: int = 1
     """CPU threads for torch; one is fastest for these small networks"""
+    compile: bool = True
+    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -352,15 +354,66 @@ def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
     return layer
 
 
+class SpectralNorm(nn.Module):
+    """A linear layer with weight W / sigma, sigma the largest singular value of W (Miyato et al., 2018).
+
+    The estimate of torch.nn.utils.parametrizations.spectral_norm: sigma = u^T W v, with u and v from
+    power iteration and no gradient through them; one power iteration per forward in training mode, none
+    in eval mode. x (W / sigma)^T + b is computed as (x W^T) / sigma + b, the same map, which spares the
+    backward pass two passes over W, and compiles where torch's parametrization does not.
+    """
+
+    def __init__(self, layer: nn.Linear, eps: float = 1e-12):
+        super().__init__()
+        self.layer, self.eps = layer, eps
+        self.register_buffer("u", F.normalize(layer.weight.new_empty(layer.out_features).normal_(), dim=0, eps=eps))
+        self.register_buffer("v", F.normalize(layer.weight.new_empty(layer.in_features).normal_(), dim=0, eps=eps))
+        self.fixed_weight = None  # W / sigma while fixed_spectral_norm() holds the network fixed
+        for _ in range(15):  # as torch does, so that the first sigma is already accurate
+            self.power_iteration()
+
+    @torch.no_grad()
+    def power_iteration(self) -> None:
+        self.u.copy_(F.normalize(torch.mv(self.layer.weight, self.v), dim=0, eps=self.eps))
+        self.v.copy_(F.normalize(torch.mv(self.layer.weight.t(), self.u), dim=0, eps=self.eps))
+
+    def sigma(self) -> torch.Tensor:
+        return torch.dot(self.u, torch.mv(self.layer.weight, self.v))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fixed_weight is not None:
+            return F.linear(x, self.fixed_weight, self.layer.bias)
+        if self.training:
+            self.power_iteration()
+        return torch.addcdiv(self.layer.bias, F.linear(x, self.layer.weight), self.sigma())
+
+
+@contextlib.contextmanager
+def fixed_spectral_norm(agent: nn.Module):
+    """Hold the spectrally normalised weights fixed, e.g. for a rollout, during which the parameters do not
+    change: each layer runs one power iteration (in training mode) and divides its weight once, on entry."""
+    layers = [m for m in agent.modules() if isinstance(m, SpectralNorm)]
+    with torch.no_grad():
+        for m in layers:
+            if m.training:
+                m.power_iteration()
+            m.fixed_weight = m.layer.weight / m.sigma()
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.fixed_weight = None
+
+
 def mlp(in_dim: int, out_dim: int, out_gain: float, args: Args) -> nn.Sequential:
-    """Two hidden layers, each spectrally normalised (one power iteration per training forward) and
-    followed by the activation and consistent dropout; a plain linear output layer."""
+    """Two hidden layers, each spectrally normalised and followed by the activation and consistent
+    dropout; a plain linear output layer."""
     activation = {"relu": nn.ReLU, "tanh": nn.Tanh}[args.activation]
     layers = []
     for d_in in (in_dim, args.width):
         hidden = layer_init(nn.Linear(d_in, args.width), math.sqrt(2))
         if args.spectral_norm:
-            hidden = spectral_norm(hidden)
+            hidden = SpectralNorm(hidden)
         layers += [hidden, activation(), ConsistentDropout(args.dropout_rate)]
     layers.append(layer_init(nn.Linear(args.width, out_dim), out_gain))
     return nn.Sequential(*layers)
@@ -509,18 +562,45 @@ def rollout_and_advantages(agent: Agent, envs: gym.vector.VectorEnv, next_obs: n
                            device: torch.device, on_episode) -> tuple[Batch, np.ndarray, np.ndarray, np.ndarray]:
     """Collect a rollout and its GAE advantages; returns the batch, its values, advantages and the next obs."""
     agent.train(args.thompson)
-    # The parameters are fixed during a rollout, so each normalised weight is computed once (one power
-    # iteration) and shared by every step and by the value samples.
-    with torch.inference_mode(), parametrize.cached():
+    # one power iteration per normalised layer for the whole rollout and its value samples
+    with torch.inference_mode(), fixed_spectral_norm(agent):
         batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
         values, next_values = posterior_values(agent, batch, args)
     advantages = gae(batch.rewards, values, next_values, batch.dones, args.gamma, args.gae_lambda)
     return batch, values, advantages, next_obs
 
 
+def minibatch_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, advantages: torch.Tensor,
+                   returns: torch.Tensor, args: Args) -> tuple[torch.Tensor, ...]:
+    """vsop_loss of one minibatch, and the log-probabilities; the part of the update that --compile compiles."""
+    logprob, entropy = agent.log_prob_entropy(obs, actions)
+    value = agent.get_value(obs)
+    return *vsop_loss(logprob, entropy, value, advantages, returns, args), logprob
+
+
+def compile_loss(args: Args, device: torch.device):
+    """minibatch_loss, compiled by torch.compile unless --no-compile (or no C++ compiler for the CPU)."""
+    if not args.compile:
+        return minibatch_loss
+    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
+    if device.type == "cpu" and shutil.which(compiler) is None:
+        print(f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+              "(install it, or pass --no-compile)", file=sys.stderr)
+        return minibatch_loss
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw dropout masks from a generator of its own; this keeps torch's, as
+    # on the CPU, so that a seed gives the same masks with and without --compile
+    torch._inductor.config.fallback_random = True
+    return torch.compile(minibatch_loss, dynamic=False)
+
+
 def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advantages: torch.Tensor,
-           returns: torch.Tensor, args: Args, iteration: int) -> dict[str, torch.Tensor]:
-    """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient."""
+           returns: torch.Tensor, args: Args, iteration: int, loss_fn=minibatch_loss) -> dict[str, torch.Tensor]:
+    """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient.
+
+    loss_fn is minibatch_loss or its compiled version (compile_loss).
+    """
     agent.train()
     obs = batch.obs.reshape(-1, batch.obs.shape[-1])
     actions = batch.actions.reshape(-1, batch.actions.shape[-1])
@@ -534,9 +614,8 @@ def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advanta
         for start in range(0, batch_size, minibatch_size):
             mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
                 t[start: start + minibatch_size] for t in shuffled)
-            logprob, entropy = agent.log_prob_entropy(mb_obs, mb_actions)
-            value = agent.get_value(mb_obs)
-            loss, pg_loss, v_loss, entropy_loss = vsop_loss(logprob, entropy, value, mb_advantages, mb_returns, args)
+            loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(agent, mb_obs, mb_actions, mb_advantages,
+                                                                   mb_returns, args)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
@@ -635,12 +714,12 @@ def evaluate(agent: Agent, args: Args, run_name: str, env_stats: dict, device: t
     agent.eval()
     returns = []
     obs, _ = envs.reset(seed=args.seed + 10_000)
-    while len(returns) < args.eval_episodes:
-        with torch.inference_mode():
+    with torch.inference_mode(), fixed_spectral_norm(agent):
+        while len(returns) < args.eval_episodes:
             action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
-        obs, _, _, _, infos = envs.step(action.cpu().numpy())
-        if "final_info" in infos and "episode" in infos["final_info"]:
-            returns.append(float(infos["final_info"]["episode"]["r"][0]))
+            obs, _, _, _, infos = envs.step(action.cpu().numpy())
+            if "final_info" in infos and "episode" in infos["final_info"]:
+                returns.append(float(infos["final_info"]["episode"]["r"][0]))
     envs.close()
     return returns
 
@@ -760,6 +839,7 @@ def main(args: Args) -> None:
     agent = Agent(int(np.prod(envs.single_observation_space.shape)),
                   int(np.prod(envs.single_action_space.shape)), args).to(device)
     optimizer = make_optimizer(agent, args)
+    loss_fn = compile_loss(args, device)
     global_step, start_iteration = 0, 1
     if checkpoint is not None:
         if not args.eval_only and "optimizer" not in checkpoint:
@@ -816,7 +896,7 @@ def main(args: Args) -> None:
             global_step += batch_size
             returns = advantages + values
             stats = update(agent, optimizer, batch, torch.as_tensor(advantages, dtype=torch.float32, device=device),
-                           torch.as_tensor(returns, dtype=torch.float32, device=device), args, iteration)
+                           torch.as_tensor(returns, dtype=torch.float32, device=device), args, iteration, loss_fn)
             if not all(torch.isfinite(p).all() for p in agent.parameters()):
                 raise Diverged(f"non-finite parameters at iteration {iteration}")
 

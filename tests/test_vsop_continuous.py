@@ -1,11 +1,13 @@
 """Unit tests pinning each algorithmic piece of vsop_continuous.py on hand-made inputs."""
 
+import copy
 import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
+from torch.nn.utils.parametrizations import spectral_norm
 
 import tests.envs  # noqa: F401  (registers the test envs)
 from tests.harness import load_script
@@ -125,13 +127,40 @@ def test_consistent_dropout_one_mask_per_call_shared_by_rows():
 
 
 def test_hidden_layers_spectrally_normalised_outputs_not():
-    args = make_args()
-    agent = vsop.Agent(5, 2, args)
+    agent = vsop.Agent(5, 2, make_args())
     for net in (agent.actor_mean, agent.critic):
-        hidden = [m for m in net if isinstance(m, torch.nn.Linear)]
-        assert [vsop.parametrize.is_parametrized(m, "weight") for m in hidden] == [True, True, False]
+        layers = [m for m in net if isinstance(m, (torch.nn.Linear, vsop.SpectralNorm))]
+        assert [type(m) for m in layers] == [vsop.SpectralNorm, vsop.SpectralNorm, torch.nn.Linear]
     plain = vsop.Agent(5, 2, make_args(spectral_norm=False))
-    assert not any(vsop.parametrize.is_parametrized(m) for m in plain.modules() if isinstance(m, torch.nn.Linear))
+    assert not any(isinstance(m, vsop.SpectralNorm) for m in plain.modules())
+
+
+def effective_weight(layer):
+    """The matrix W / sigma a normalised layer applies, read off its output on the unit vectors."""
+    eye = torch.eye(layer.layer.in_features)
+    return (layer(eye) - layer.layer.bias).T
+
+
+def test_spectral_norm_matches_torch_parametrization():
+    for shape in [(11, 256), (256, 256)]:
+        torch.manual_seed(0)
+        ours = vsop.SpectralNorm(vsop.layer_init(torch.nn.Linear(*shape), math.sqrt(2)))
+        torch.manual_seed(0)
+        ref = spectral_norm(vsop.layer_init(torch.nn.Linear(*shape), math.sqrt(2)))
+        with torch.no_grad():  # weights far from the initial estimate, so that u, v move at every step
+            noise = torch.randn(shape[::-1])
+            ours.layer.weight.add_(noise)
+            ref.parametrizations.weight.original.add_(noise)
+        x = torch.randn(7, shape[0], requires_grad=True)
+        for train in (True, True, False, True):
+            ours.train(train), ref.train(train)
+            y_ours, y_ref = ours(x), ref(x)
+            assert torch.allclose(y_ours, y_ref, atol=1e-5)
+            estimate = ref.parametrizations.weight[0]
+            assert torch.allclose(ours.u, estimate._u, atol=1e-6) and torch.allclose(ours.v, estimate._v, atol=1e-6)
+            g_ours = torch.autograd.grad(y_ours.square().sum(), ours.layer.weight)[0]
+            g_ref = torch.autograd.grad(y_ref.square().sum(), ref.parametrizations.weight.original)[0]
+            assert torch.allclose(g_ours, g_ref, atol=1e-5)  # the gradient flows through sigma as torch's does
 
 
 def test_spectral_norm_of_normalised_weight_converges_to_one():
@@ -145,12 +174,36 @@ def test_spectral_norm_of_normalised_weight_converges_to_one():
     for _ in range(500):  # forward passes without updates: one power iteration each
         agent.actor_mean(x), agent.critic(x)
     agent.eval()
-    for net in (agent.actor_mean, agent.critic):
-        for layer in [m for m in net if isinstance(m, torch.nn.Linear)][:2]:
-            sigma = torch.linalg.matrix_norm(layer.weight.detach(), ord=2).item()
-            assert sigma == pytest.approx(1.0, abs=1e-3)
-            original = layer.parametrizations.weight.original
-            assert torch.linalg.matrix_norm(original.detach(), ord=2).item() > 2  # it is the division that makes it 1
+    for layer in [m for m in agent.modules() if isinstance(m, vsop.SpectralNorm)]:
+        with torch.no_grad():
+            assert torch.linalg.matrix_norm(effective_weight(layer), ord=2).item() == pytest.approx(1.0, abs=1e-3)
+        assert torch.linalg.matrix_norm(layer.layer.weight.detach(), ord=2).item() > 2  # the division makes it 1
+
+
+def test_fixed_spectral_norm_runs_one_power_iteration_on_entry():
+    torch.manual_seed(0)
+    layer = vsop.SpectralNorm(torch.nn.Linear(6, 4))
+    with torch.no_grad():
+        layer.layer.weight.mul_(3.0).add_(torch.randn(4, 6))
+    x = torch.randn(3, 6)
+    reference = copy.deepcopy(layer)
+    reference.train()
+    reference.power_iteration()
+    reference.eval()  # u, v after exactly one more power iteration, and no more
+    layer.train()
+    with torch.no_grad(), vsop.fixed_spectral_norm(layer):
+        outputs = [layer(x) for _ in range(3)]
+    assert torch.equal(layer.u, reference.u) and torch.equal(layer.v, reference.v)
+    for y in outputs:
+        assert torch.allclose(y, reference(x), atol=1e-6)
+    assert layer.fixed_weight is None  # on exit the layer iterates again
+    layer(x)
+    assert not torch.equal(layer.u, reference.u)
+    layer.eval()
+    u = layer.u.clone()
+    with torch.no_grad(), vsop.fixed_spectral_norm(layer):  # in eval mode: no iteration at all
+        layer(x)
+    assert torch.equal(layer.u, u)
 
 
 def test_orthogonal_init_and_log_std():
@@ -289,3 +342,13 @@ def test_evaluation_envs_freeze_observation_statistics_and_keep_raw_rewards():
     with pytest.raises(AttributeError):
         envs.get_attr("return_rms")  # no reward scaling in evaluation
     envs.close()
+
+
+def test_compile_without_a_cpp_compiler_warns_and_runs_uncompiled(monkeypatch, capsys):
+    cpu = torch.device("cpu")
+    assert vsop.compile_loss(make_args(compile=False), cpu) is vsop.minibatch_loss
+    assert capsys.readouterr().err == ""
+    monkeypatch.setenv("CXX", "no-such-compiler")
+    assert vsop.compile_loss(make_args(), cpu) is vsop.minibatch_loss
+    assert capsys.readouterr().err == ("warning: torch.compile needs the C++ compiler no-such-compiler on the CPU; "
+                                       "running uncompiled (install it, or pass --no-compile)\n")

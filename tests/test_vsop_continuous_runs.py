@@ -12,7 +12,7 @@ import torch
 from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars, script_env
 
 vsop = load_script("vsop_continuous")
-SHORT = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-cuda", "--no-progress"]
+SHORT = ["--no-compile", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-cuda", "--no-progress"]
 LOGGED = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
           "losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl",
           "losses/explained_variance"}
@@ -23,12 +23,12 @@ def assert_clean_exit(result, code):
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("env_id, extra", [
-    ("Hopper-v4", []),
-    ("Hopper-v5", ["--num-envs", "2", "--async-envs"]),
+@pytest.mark.parametrize("env_id, num_envs, extra", [
+    ("Hopper-v4", 1, ["--compile"]),
+    ("Hopper-v5", 2, ["--num-envs", "2", "--async-envs"]),
 ])
-def test_two_iterations_write_every_tag(tmp_path, env_id, extra):
-    steps = 512 * (2 if extra else 1)
+def test_two_iterations_write_every_tag(tmp_path, env_id, num_envs, extra):
+    steps = 512 * num_envs
     result = run_script("vsop_continuous", "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra,
                         cwd=tmp_path)
     assert_clean_exit(result, 0)
