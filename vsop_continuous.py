@@ -333,19 +333,40 @@ class ConsistentDropout(nn.Module):
     """Dropout with one Bernoulli mask per forward call, shared by every row of the batch.
 
     A mask is one sample of the network's weights from the approximate posterior, so a whole batch is
-    evaluated under one sampled network. Identity in eval mode.
+    evaluated under one sampled network. Identity in eval mode. presample(n) draws the masks of the next
+    n calls (a rollout's steps) in one Bernoulli call instead of n, which is much faster on the CPU.
     """
 
-    def __init__(self, p: float):
+    def __init__(self, num_features: int, p: float):
         super().__init__()
-        self.p = p
+        self.num_features, self.p = num_features, p
+        self.presampled = None  # an iterator over masks drawn by presample()
+
+    def sample(self, n: int, device: torch.device, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """n masks, scaled by 1 / (1 - p)."""
+        keep = 1.0 - self.p
+        return torch.empty(n, self.num_features, device=device, dtype=dtype).bernoulli_(keep).div_(keep)
+
+    def presample(self, n: int, device: torch.device) -> None:
+        self.presampled = iter(self.sample(n, device))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.p == 0:
             return x
-        keep = 1.0 - self.p
-        mask = torch.empty(x.shape[-1], device=x.device, dtype=x.dtype).bernoulli_(keep)
-        return x * (mask / keep)
+        return x * (self.sample(1, x.device, x.dtype)[0] if self.presampled is None else next(self.presampled))
+
+
+@contextlib.contextmanager
+def presampled_masks(net: nn.Module, num_calls: int, device: torch.device):
+    """Within, each dropout layer of net (in training mode) uses masks drawn on entry, one per call."""
+    layers = [m for m in net.modules() if isinstance(m, ConsistentDropout) and m.training and m.p > 0]
+    for m in layers:
+        m.presample(num_calls, device)
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.presampled = None
 
 
 def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
@@ -414,7 +435,7 @@ def mlp(in_dim: int, out_dim: int, out_gain: float, args: Args) -> nn.Sequential
         hidden = layer_init(nn.Linear(d_in, args.width), math.sqrt(2))
         if args.spectral_norm:
             hidden = SpectralNorm(hidden)
-        layers += [hidden, activation(), ConsistentDropout(args.dropout_rate)]
+        layers += [hidden, activation(), ConsistentDropout(args.width, args.dropout_rate)]
     layers.append(layer_init(nn.Linear(args.width, out_dim), out_gain))
     return nn.Sequential(*layers)
 
@@ -513,12 +534,13 @@ def collect_rollout(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarr
     """Run num_steps steps in every env. With Thompson sampling the actor stays in training mode,
     so each step acts under a freshly sampled dropout mask."""
     T, E = args.num_steps, args.num_envs
-    obs, actions, means = [], [], []
+    obs = np.empty((T,) + next_obs.shape, dtype=np.float32)
+    actions, means = [], []
     rewards, dones, terminated = np.zeros((T, E)), np.zeros((T, E)), np.zeros((T, E))
     final_obs = []
     for step in range(T):
-        obs.append(torch.tensor(next_obs, dtype=torch.float32, device=device))  # a copy: envs reuse their buffer
-        action, mean = agent.act(obs[-1])
+        obs[step] = next_obs  # a copy: envs reuse their buffer
+        action, mean = agent.act(torch.from_numpy(obs[step]).to(device))
         actions.append(action)
         means.append(mean)
         next_obs, rewards[step], term, trunc, infos = envs.step(action.cpu().numpy())
@@ -529,7 +551,7 @@ def collect_rollout(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarr
             episode = infos["final_info"]["episode"]
             for e in np.flatnonzero(infos["final_info"]["_episode"]):
                 on_episode(step, float(episode["r"][e]), int(episode["l"][e]))
-    obs, actions = torch.stack(obs), torch.stack(actions)
+    obs, actions = torch.from_numpy(obs).to(device), torch.stack(actions)
     # log-probabilities under the policy each action was sampled from, computed once for the whole rollout
     logprobs = gaussian_log_prob(actions, torch.stack(means), agent.actor_logstd)
     next_obs_t = torch.tensor(next_obs, dtype=torch.float32, device=device)
@@ -564,7 +586,9 @@ def rollout_and_advantages(agent: Agent, envs: gym.vector.VectorEnv, next_obs: n
     agent.train(args.thompson)
     # one power iteration per normalised layer for the whole rollout and its value samples
     with torch.inference_mode(), fixed_spectral_norm(agent):
-        batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
+        # with Thompson sampling, the actor's dropout masks of every step, drawn at once
+        with presampled_masks(agent.actor_mean, args.num_steps, device):
+            batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
         values, next_values = posterior_values(agent, batch, args)
     advantages = gae(batch.rewards, values, next_values, batch.dones, args.gamma, args.gae_lambda)
     return batch, values, advantages, next_obs
@@ -607,6 +631,7 @@ def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advanta
     old_logprobs, advantages, returns = batch.logprobs.reshape(-1), advantages.reshape(-1), returns.reshape(-1)
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
+    params = list(agent.parameters())
     for _ in range(args.update_epochs):
         # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
         perm = torch.randperm(batch_size, device=obs.device)
@@ -616,10 +641,11 @@ def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advanta
                 t[start: start + minibatch_size] for t in shuffled)
             loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(agent, mb_obs, mb_actions, mb_advantages,
                                                                    mb_returns, args)
-            optimizer.zero_grad(set_to_none=True)
+            for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+                p.grad = None
             loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
-            if not (torch.isfinite(loss) and torch.isfinite(grad_norm)):
+            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+            if not torch.isfinite(loss + grad_norm):  # one check for both
                 name = "loss" if not torch.isfinite(loss) else "gradient norm"
                 raise Diverged(f"non-finite {name} at iteration {iteration}")
             optimizer.step()

@@ -115,7 +115,7 @@ def test_negative_advantages_contribute_no_policy_gradient():
 
 def test_consistent_dropout_one_mask_per_call_shared_by_rows():
     torch.manual_seed(0)
-    drop = vsop.ConsistentDropout(0.5)
+    drop = vsop.ConsistentDropout(1000, 0.5)
     x = torch.ones(8, 1000)
     y = drop(x)
     assert torch.equal(y, y[:1].expand_as(y))  # every row got the same mask
@@ -124,6 +124,26 @@ def test_consistent_dropout_one_mask_per_call_shared_by_rows():
     assert not torch.equal(drop(x), y)  # a fresh mask per call
     drop.eval()
     assert torch.equal(drop(x), x)
+
+
+def test_presampled_masks_are_used_one_per_call_then_fresh_ones():
+    drop = vsop.ConsistentDropout(300, 0.5)
+    net = torch.nn.Sequential(torch.nn.Identity(), drop)
+    x = torch.ones(4, 300)
+    torch.manual_seed(0)
+    expected = drop.sample(3, torch.device("cpu"))  # what presampling draws from this seed
+    torch.manual_seed(0)
+    with vsop.presampled_masks(net, 3, torch.device("cpu")):
+        outputs = [net(x) for _ in range(3)]
+        with pytest.raises(StopIteration):  # more calls than masks drawn is a bug, not a silent fresh draw
+            net(x)
+    for y, mask in zip(outputs, expected):
+        assert torch.equal(y, mask.expand_as(y))
+    assert drop.presampled is None
+    assert not any(torch.equal(net(x)[0], mask) for mask in expected)  # after the block: fresh masks
+    drop.eval()
+    with vsop.presampled_masks(net, 3, torch.device("cpu")):  # eval mode: nothing drawn, identity
+        assert drop.presampled is None and torch.equal(net(x), x)
 
 
 def test_hidden_layers_spectrally_normalised_outputs_not():

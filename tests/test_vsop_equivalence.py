@@ -2,9 +2,10 @@
 
 The plain version below is written the obvious way: per-step tensor writes, torch.distributions.Normal,
 a CleanRL-style GAE loop, per-minibatch index gathers, the default (unfused) AdamW and gradient clipping.
-It consumes the random number generator in the same order (per rollout step: the two dropout masks of the
-actor, then the action noise; then the critic's masks for the value samples; per epoch: the permutation,
-then per minibatch the actor's and the critic's masks), so that both compute one and the same iteration.
+It consumes the random number generator in the same order (at the start of the rollout: the actor's dropout
+masks of every step, first layer then second; per rollout step: the action noise; then the critic's masks
+for the value samples; per epoch: the permutation, then per minibatch the actor's and the critic's masks),
+so that both compute one and the same iteration.
 The method's own choices are spelled out: the normalised weights of a rollout come from one power
 iteration at its start; every forward pass of the update does one power iteration.
 """
@@ -67,15 +68,15 @@ def plain_state(plain):
     return state
 
 
-def plain_mlp_forward(x, layers, dropout_rate, train):
+def plain_mlp_forward(x, layers, dropout_rate, train, masks=None):
     """Two hidden layers (activation, then one dropout mask for the whole batch) and a linear output;
-    layers are (weight, bias) pairs."""
+    layers are (weight, bias) pairs; masks, if given, are the two 0/1 masks to use."""
     for i, (weight, bias) in enumerate(layers):
         x = F.linear(x, weight, bias)
         if i < len(layers) - 1:
             x = torch.relu(x)
             if train and dropout_rate > 0:
-                mask = torch.empty(x.shape[-1]).bernoulli_(1 - dropout_rate)
+                mask = torch.empty(1, x.shape[-1]).bernoulli_(1 - dropout_rate) if masks is None else masks[i]
                 x = x * (mask / (1 - dropout_rate))
     return x
 
@@ -110,9 +111,12 @@ def plain_iteration(agent, args, seed):
     std = agent.actor_logstd.detach().exp()
     with torch.no_grad():
         actor_layers = weights(agent.actor)  # one power iteration per layer for the whole rollout
+        # the actor's masks of every step, layer by layer, drawn at the start of the rollout
+        masks = [torch.empty(T, args.width).bernoulli_(1 - args.dropout_rate) for _ in range(2)]
         for t in range(T):
             obs[t] = torch.tensor(next_obs, dtype=torch.float32)
-            mean = plain_mlp_forward(obs[t], actor_layers, args.dropout_rate, train=True)
+            mean = plain_mlp_forward(obs[t], actor_layers, args.dropout_rate, train=True,
+                                     masks=[m[t] for m in masks])
             dist = torch.distributions.Normal(mean, std)
             action = mean + std * torch.randn_like(mean)
             actions[t], logprobs[t] = action, dist.log_prob(action).sum(-1)
