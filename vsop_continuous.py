@@ -271,7 +271,8 @@ def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, ev
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, signal.SIG_IGN)
         env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
-        env = gym.wrappers.FlattenObservation(env)
+        if len(env.observation_space.shape or ()) != 1:  # a Dict or a many-dimensional Box
+            env = gym.wrappers.FlattenObservation(env)
         env = gym.wrappers.RecordEpisodeStatistics(env)
         if video_dir and idx == 0:
             record = (lambda episode: episode < args.eval_episodes) if evaluation else None  # None: capped cubic

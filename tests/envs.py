@@ -35,3 +35,23 @@ class DiscreteObservations(Counting):
     def __init__(self):
         super().__init__()
         self.observation_space = gym.spaces.Discrete(4)
+
+
+class DictObservations(Counting):
+    """The counting env with its observation split into a Dict of two Boxes: t and 2t."""
+
+    def __init__(self):
+        super().__init__()
+        box = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+        self.observation_space = gym.spaces.Dict({"t": box, "twice_t": box})
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed)
+        return {"t": obs, "twice_t": 2 * obs}, info
+
+    def step(self, action):
+        obs, *rest = super().step(action)
+        return {"t": obs, "twice_t": 2 * obs}, *rest
+
+
+gym.register("DictObservations-v0", entry_point="tests.envs:DictObservations")

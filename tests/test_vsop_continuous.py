@@ -4,6 +4,7 @@ import copy
 import dataclasses
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -361,6 +362,22 @@ def test_evaluation_envs_freeze_observation_statistics_and_keep_raw_rewards():
     assert envs.get_attr("obs_rms")[0].count == count
     with pytest.raises(AttributeError):
         envs.get_attr("return_rms")  # no reward scaling in evaluation
+    envs.close()
+
+
+def test_dict_observations_are_flattened_flat_boxes_are_left_alone():
+    envs = vsop.make_envs(make_args(env_id="tests.envs:DictObservations-v0", norm_obs=False), 1)
+    assert envs.single_observation_space.shape == (2,)
+    envs.reset(seed=0)
+    obs, *_ = envs.step(np.zeros((1, 1), np.float32))
+    assert obs.tolist() == [[1.0, 2.0]]
+    envs.close()
+    envs = vsop.make_envs(make_args(env_id="Hopper-v4"), 1)
+    wrappers, env = [], envs.envs[0]
+    while isinstance(env, gym.Wrapper):
+        wrappers.append(type(env).__name__)
+        env = env.env
+    assert "FlattenObservation" not in wrappers and "NormalizeObservation" in wrappers
     envs.close()
 
 
