@@ -381,8 +381,9 @@ class SpectralNorm(nn.Module):
 
     The estimate of torch.nn.utils.parametrizations.spectral_norm: sigma = u^T W v, with u and v from
     power iteration and no gradient through them; one power iteration per forward in training mode, none
-    in eval mode. x (W / sigma)^T + b is computed as (x W^T) / sigma + b, the same map, which spares the
-    backward pass two passes over W, and compiles where torch's parametrization does not.
+    in eval mode. x (W / sigma)^T + b is computed as (x W^T) / sigma + b, the same map with the division
+    on the output instead of the weight, which is cheaper in the backward pass and compiles where torch's
+    parametrization does not.
     """
 
     def __init__(self, layer: nn.Linear, eps: float = 1e-12):
