@@ -181,12 +181,14 @@ def format_table(results: dict[str, list[float]], env_id: str) -> str:
     medians = {k: statistics.median(v) for k, v in results.items()}
     base = medians[labels[0]]
     lines = [
-        f"| command ({env_id}) | median SPS | ratio to first | SPS per repeat |",
-        "|---|---:|---:|---|",
+        f"| command ({env_id}) | median SPS | ratio to first | median ratio within a repeat | SPS per repeat |",
+        "|---|---:|---:|---:|---|",
     ]
     for k in labels:
         runs = ", ".join(f"{x:.0f}" for x in results[k])
-        lines.append(f"| `{k}` | {medians[k]:.0f} | {medians[k] / base:.2f} | {runs} |")
+        # the two runs of one repeat ran minutes apart at most, so their ratio is steadier on a noisy machine
+        paired = statistics.median(x / y for x, y in zip(results[k], results[labels[0]]))
+        lines.append(f"| `{k}` | {medians[k]:.0f} | {medians[k] / base:.2f} | {paired:.2f} | {runs} |")
     return "\n".join(lines) + "\n"
 
 

@@ -68,15 +68,22 @@ def test_interleaved_median_and_ratio(standin: Path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert rc == 0
     # Points at steps 250..1000: 750 steps over 3 * dt seconds; the 100 s before the first point are left out.
-    assert "| `slow` | 500 | 1.00 | 500, 500 |" in out
-    assert "| `fast` | 1000 | 2.00 | 1000, 1000 |" in out
+    assert "| `slow` | 500 | 1.00 | 1.00 | 500, 500 |" in out
+    assert "| `fast` | 1000 | 2.00 | 2.00 | 1000, 1000 |" in out
     assert order.read_text().split("\n")[:-1] == ["0.5 1", "0.25 1", "0.5 1", "0.25 1"]  # A B A B, one thread
 
 
 def test_table_median_of_uneven_repeats():
     results = {"a": [100.0, 300.0, 200.0], "b": [50.0, 150.0, 100.0]}
     table = sps.format_table(results, "Toy-v0")
-    assert "| `a` | 200 | 1.00 | 100, 300, 200 |" in table and "| `b` | 100 | 0.50 |" in table
+    assert "| `a` | 200 | 1.00 | 1.00 | 100, 300, 200 |" in table and "| `b` | 100 | 0.50 | 0.50 |" in table
+
+
+def test_table_ratio_within_repeats_differs_from_ratio_of_medians():
+    # b is twice as fast as a in every repeat, but the machine was slow in a's best repeat
+    results = {"a": [100.0, 400.0, 110.0], "b": [200.0, 120.0, 220.0]}
+    table = sps.format_table(results, "Toy-v0")
+    assert "| `b` | 200 | 1.82 | 2.00 | 200, 120, 220 |" in table
 
 
 def test_too_short_run_is_an_error(standin: Path, capsys, monkeypatch):
