@@ -15,7 +15,8 @@ string); everything after `--` goes to every command.  A command runs as
 (`--total-timesteps` is left out where the command sets it itself).  The
 commands run one at a time, interleaved (A B C A B C ...), `--repeats` times,
 so that a change in the machine's load hits all of them alike; the table shows
-the median over repeats and its ratio to the first command's median.
+the median over repeats, its ratio to the first command's median, and the
+median over repeats of the ratio to the first command's run in the same repeat.
 
 How SPS is measured: each child runs in its own temporary working directory,
 so its run folder is the only one there.  The scripts log `charts/SPS` once
