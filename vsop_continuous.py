@@ -221,8 +221,16 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 def validate_args(args: Args) -> None:
     """Reject settings that cannot train, before anything is built."""
-    for name in ("total_timesteps", "num_envs", "num_steps", "num_minibatches", "update_epochs",
-                 "width", "num_advantage_samples", "torch_threads"):
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "width",
+        "num_advantage_samples",
+        "torch_threads",
+    ):
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     for name in ("learning_rate", "num_weight_decay", "max_grad_norm", "adam_eps"):
@@ -289,7 +297,9 @@ def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, ev
     return thunk
 
 
-def make_envs(args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False) -> gym.vector.VectorEnv:
+def make_envs(
+    args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False
+) -> gym.vector.VectorEnv:
     """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
     try:
         probe = gym.make(args.env_id)
@@ -317,14 +327,17 @@ def check_rendering(env_id: str) -> None:
     # torch's optimisers load triton lazily; its LLVM must be loaded before Mesa's EGL loads its own LLVM,
     # or the process crashes when the optimiser is built
     import torch._dynamo  # noqa: F401
+
     try:
         env = gym.make(env_id, render_mode="rgb_array")
         env.reset(seed=0)
         env.render()
         env.close()
     except Exception as e:
-        raise UsageError(f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-                         f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa") from None
+        raise UsageError(
+            f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+            f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+        ) from None
 
 
 # ---------------------------------------------------------------- network
@@ -474,16 +487,21 @@ def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
     """AdamW with weight decay (1 - p) / (2 N): the Gaussian prior under which dropout is approximate
     Bayesian inference. N = inf means no prior, i.e. plain Adam."""
     weight_decay = (1 - args.dropout_rate) / (2 * args.num_weight_decay)
-    return torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=weight_decay,
-                             fused=True)
+    return torch.optim.AdamW(
+        agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=weight_decay, fused=True
+    )
 
 
 # ---------------------------------------------------------------- loss and advantages
 
 
 def vsop_loss(
-    logprob: torch.Tensor, entropy: torch.Tensor, value: torch.Tensor,
-    advantages: torch.Tensor, returns: torch.Tensor, args: Args,
+    logprob: torch.Tensor,
+    entropy: torch.Tensor,
+    value: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    args: Args,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """-mean(relu(A) log pi) + vf_coef * 0.5 mean((V - R)^2) - ent_coef * entropy.
 
@@ -498,8 +516,9 @@ def vsop_loss(
     return loss, pg_loss, v_loss, entropy_loss
 
 
-def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, dones: np.ndarray,
-        gamma: float, lam: float) -> np.ndarray:
+def gae(
+    rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, dones: np.ndarray, gamma: float, lam: float
+) -> np.ndarray:
     """Generalised advantage estimates, arrays shaped [num_steps, num_envs].
 
     next_values[t] is the value of the state reached by step t, already 0 where it is terminal;
@@ -531,8 +550,9 @@ class Batch:
     final_obs: list[tuple[int, int, np.ndarray]]  # (step, env, final observation) of bootstrapped truncations
 
 
-def collect_rollout(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args,
-                    device: torch.device, on_episode) -> tuple[Batch, np.ndarray]:
+def collect_rollout(
+    agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
+) -> tuple[Batch, np.ndarray]:
     """Run num_steps steps in every env. With Thompson sampling the actor stays in training mode,
     so each step acts under a freshly sampled dropout mask."""
     T, E = args.num_steps, args.num_envs
@@ -570,20 +590,22 @@ def posterior_values(agent: Agent, batch: Batch, args: Args) -> tuple[np.ndarray
     T, E = batch.rewards.shape
     rows = [batch.obs.reshape(T * E, -1), batch.next_obs]
     if batch.final_obs:
-        rows.append(torch.as_tensor(np.stack([o for _, _, o in batch.final_obs]), dtype=torch.float32,
-                                    device=batch.obs.device))
+        rows.append(
+            torch.as_tensor(np.stack([o for _, _, o in batch.final_obs]), dtype=torch.float32, device=batch.obs.device)
+        )
     rows = torch.cat(rows)
     v = torch.stack([agent.get_value(rows) for _ in range(args.num_advantage_samples)]).mean(0).cpu().numpy()
     values = v[: T * E].reshape(T, E)
-    next_values = np.concatenate([values[1:], v[None, T * E: T * E + E]])
+    next_values = np.concatenate([values[1:], v[None, T * E : T * E + E]])
     next_values[batch.dones == 1] = 0.0
     for i, (step, env, _) in enumerate(batch.final_obs):
         next_values[step, env] = v[T * E + E + i]
     return values, next_values
 
 
-def rollout_and_advantages(agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args,
-                           device: torch.device, on_episode) -> tuple[Batch, np.ndarray, np.ndarray, np.ndarray]:
+def rollout_and_advantages(
+    agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
+) -> tuple[Batch, np.ndarray, np.ndarray, np.ndarray]:
     """Collect a rollout and its GAE advantages; returns the batch, its values, advantages and the next obs."""
     agent.train(args.thompson)
     # one power iteration per normalised layer for the whole rollout and its value samples
@@ -596,8 +618,9 @@ def rollout_and_advantages(agent: Agent, envs: gym.vector.VectorEnv, next_obs: n
     return batch, values, advantages, next_obs
 
 
-def minibatch_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor, advantages: torch.Tensor,
-                   returns: torch.Tensor, args: Args) -> tuple[torch.Tensor, ...]:
+def minibatch_loss(
+    agent: Agent, obs: torch.Tensor, actions: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor, args: Args
+) -> tuple[torch.Tensor, ...]:
     """vsop_loss of one minibatch, and the log-probabilities; the part of the update that --compile compiles."""
     logprob, entropy = agent.log_prob_entropy(obs, actions)
     value = agent.get_value(obs)
@@ -610,8 +633,11 @@ def compile_loss(args: Args, device: torch.device):
         return minibatch_loss
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
     if device.type == "cpu" and shutil.which(compiler) is None:
-        print(f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
-              "(install it, or pass --no-compile)", file=sys.stderr)
+        print(
+            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+            "(install it, or pass --no-compile)",
+            file=sys.stderr,
+        )
         return minibatch_loss
     import torch._inductor.config
 
@@ -621,8 +647,16 @@ def compile_loss(args: Args, device: torch.device):
     return torch.compile(minibatch_loss, dynamic=False)
 
 
-def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advantages: torch.Tensor,
-           returns: torch.Tensor, args: Args, iteration: int, loss_fn=minibatch_loss) -> dict[str, torch.Tensor]:
+def update(
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    args: Args,
+    iteration: int,
+    loss_fn=minibatch_loss,
+) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient.
 
     loss_fn is minibatch_loss or its compiled version (compile_loss).
@@ -640,9 +674,11 @@ def update(agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, advanta
         shuffled = [t[perm] for t in (obs, actions, advantages, returns, old_logprobs)]
         for start in range(0, batch_size, minibatch_size):
             mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
-                t[start: start + minibatch_size] for t in shuffled)
-            loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(agent, mb_obs, mb_actions, mb_advantages,
-                                                                   mb_returns, args)
+                t[start : start + minibatch_size] for t in shuffled
+            )
+            loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(
+                agent, mb_obs, mb_actions, mb_advantages, mb_returns, args
+            )
             for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
                 p.grad = None
             loss.backward()
@@ -678,8 +714,15 @@ def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
             envs.set_attr(name, [values[0]] * envs.num_envs)
 
 
-def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv,
-                    args: Args, global_step: int, iteration: int) -> None:
+def save_checkpoint(
+    path: Path,
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    envs: gym.vector.VectorEnv,
+    args: Args,
+    global_step: int,
+    iteration: int,
+) -> None:
     """Write atomically: a run killed while saving keeps its previous checkpoint."""
     state = {
         "script": SCRIPT,
@@ -687,8 +730,12 @@ def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, 
         "agent": agent.state_dict(),
         "optimizer": optimizer.state_dict(),
         "env_statistics": env_statistics(envs, args),
-        "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
-                "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []},
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        },
         "global_step": global_step,
         "iteration": iteration,
     }
@@ -697,8 +744,9 @@ def save_checkpoint(path: Path, agent: Agent, optimizer: torch.optim.Optimizer, 
     os.replace(tmp, path)
 
 
-def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None,
-                       envs: gym.vector.VectorEnv) -> None:
+def restore_checkpoint(
+    state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: gym.vector.VectorEnv
+) -> None:
     """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
     agent.load_state_dict(state["agent"])
     set_env_statistics(envs, state["env_statistics"])
@@ -731,8 +779,9 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
 # ---------------------------------------------------------------- evaluation
 
 
-def evaluate(agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device,
-             global_step: int) -> list[float]:
+def evaluate(
+    agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device, global_step: int
+) -> list[float]:
     """Returns of eval_episodes deterministic episodes: the Gaussian mean, dropout off, normalisation frozen."""
     video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
     envs = make_envs(dataclasses.replace(args, async_envs=False), 1, video_dir, evaluation=True)
@@ -799,8 +848,11 @@ class StopRequest:
     def _handle(self, signum, frame):
         if self.requested_at is None:
             self.requested_at = time.monotonic()
-            print(f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
+                file=sys.stderr,
+                flush=True,
+            )
         elif time.monotonic() - self.requested_at > 1.0:
             raise KeyboardInterrupt
 
@@ -813,8 +865,13 @@ class Progress:
         self.returns = collections.deque(maxlen=20)
         self.bar = None
         if args.progress:
-            self.bar = tqdm(total=num_iterations * self.batch_size, initial=global_step, unit="step",
-                            dynamic_ncols=True, file=sys.stdout)
+            self.bar = tqdm(
+                total=num_iterations * self.batch_size,
+                initial=global_step,
+                unit="step",
+                dynamic_ncols=True,
+                file=sys.stdout,
+            )
 
     def print(self, message: str) -> None:
         if self.bar is not None:
@@ -832,8 +889,11 @@ class Progress:
             self.bar.set_postfix(SPS=sps, mean_return=mean_return)
             return
         eta = (self.num_iterations - iteration) * self.batch_size / max(sps, 1)
-        print(f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps}, "
-              f"mean_return(last 20)={mean_return}, ETA={time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)
+        print(
+            f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps}, "
+            f"mean_return(last 20)={mean_return}, ETA={time.strftime('%H:%M:%S', time.gmtime(eta))}",
+            flush=True,
+        )
 
     def close(self) -> None:
         if self.bar is not None:
@@ -864,8 +924,9 @@ def main(args: Args) -> None:
     if args.capture_video and not args.eval_only:
         video_dir = new_video_dir(run_name, "train", checkpoint["global_step"] if checkpoint else 0)
     envs = make_envs(args, args.num_envs, video_dir)
-    agent = Agent(int(np.prod(envs.single_observation_space.shape)),
-                  int(np.prod(envs.single_action_space.shape)), args).to(device)
+    agent = Agent(
+        int(np.prod(envs.single_observation_space.shape)), int(np.prod(envs.single_action_space.shape)), args
+    ).to(device)
     optimizer = make_optimizer(agent, args)
     loss_fn = compile_loss(args, device)
     global_step, start_iteration = 0, 1
@@ -893,13 +954,23 @@ def main(args: Args) -> None:
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=dataclasses.asdict(args), name=run_name, id=run_name, resume="allow", save_code=True)
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=dataclasses.asdict(args),
+            name=run_name,
+            id=run_name,
+            resume="allow",
+            save_code=True,
+        )
     # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
     writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
     if checkpoint is None:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-            f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()))
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
     checkpoint_path = run_dir / "checkpoint.pt"
     stop = StopRequest()
     progress = Progress(args, num_iterations, global_step)
@@ -919,12 +990,21 @@ def main(args: Args) -> None:
             last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
             if args.anneal_lr:
                 optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-            batch, values, advantages, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device,
-                                                                         on_episode)
+            batch, values, advantages, next_obs = rollout_and_advantages(
+                agent, envs, next_obs, args, device, on_episode
+            )
             global_step += batch_size
             returns = advantages + values
-            stats = update(agent, optimizer, batch, torch.as_tensor(advantages, dtype=torch.float32, device=device),
-                           torch.as_tensor(returns, dtype=torch.float32, device=device), args, iteration, loss_fn)
+            stats = update(
+                agent,
+                optimizer,
+                batch,
+                torch.as_tensor(advantages, dtype=torch.float32, device=device),
+                torch.as_tensor(returns, dtype=torch.float32, device=device),
+                args,
+                iteration,
+                loss_fn,
+            )
             if not all(torch.isfinite(p).all() for p in agent.parameters()):
                 raise Diverged(f"non-finite parameters at iteration {iteration}")
 
@@ -941,12 +1021,15 @@ def main(args: Args) -> None:
             progress.iteration(iteration, global_step, sps)
 
             stopping = stop.requested and iteration < num_iterations
-            if stopping or (args.checkpoint_every and (iteration % args.checkpoint_every == 0
-                                                       or iteration == num_iterations)):
+            if stopping or (
+                args.checkpoint_every and (iteration % args.checkpoint_every == 0 or iteration == num_iterations)
+            ):
                 save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
             if stopping:
-                progress.print(f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
-                               f"continue with --resume {run_dir}")
+                progress.print(
+                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                    f"continue with --resume {run_dir}"
+                )
                 return
         env_stats = env_statistics(envs, args)
     except Diverged as e:
@@ -960,23 +1043,34 @@ def main(args: Args) -> None:
         envs.close()
 
     if args.save_model:
-        torch.save({"script": SCRIPT, "args": dataclasses.asdict(args), "agent": agent.state_dict(),
-                    "env_statistics": env_stats, "global_step": global_step}, run_dir / "model.pt")
+        torch.save(
+            {
+                "script": SCRIPT,
+                "args": dataclasses.asdict(args),
+                "agent": agent.state_dict(),
+                "env_statistics": env_stats,
+                "global_step": global_step,
+            },
+            run_dir / "model.pt",
+        )
         print(f"model saved to {run_dir / 'model.pt'}")
     if args.eval_episodes:
         run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
 
 
-def run_evaluation(agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict,
-                   device: torch.device, global_step: int) -> None:
+def run_evaluation(
+    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
+) -> None:
     if not args.eval_episodes:
         raise UsageError("--eval-only needs --eval-episodes N with N > 0")
     returns = evaluate(agent, args, run_name, env_stats, device, global_step)
     with SummaryWriter(str(run_dir)) as writer:
         for episode, episodic_return in enumerate(returns):
             writer.add_scalar("eval/episodic_return", episodic_return, global_step + episode)
-    print(f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
-          f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})")
+    print(
+        f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
+        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
+    )
 
 
 if __name__ == "__main__":

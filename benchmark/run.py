@@ -54,8 +54,8 @@ if __package__ in (None, ""):  # run as a file: make the `benchmark` package imp
 
 from benchmark.common import (
     LEDGER_NAME,
-    ArgumentParser,
     LOG_DIR_NAME,
+    ArgumentParser,
     UsageError,
     check_extra_args,
     child_env,

@@ -32,8 +32,15 @@ def script_env() -> dict:
 
 def run_script(name: str, *args: str, cwd: Path, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
     """Run `python {name}.py ARGS` in cwd (its runs/ folder lands there) and capture its output."""
-    return subprocess.run([sys.executable, str(ROOT / f"{name}.py"), *args], cwd=cwd, env=script_env(),
-                          capture_output=True, text=True, timeout=timeout, **kwargs)
+    return subprocess.run(
+        [sys.executable, str(ROOT / f"{name}.py"), *args],
+        cwd=cwd,
+        env=script_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **kwargs,
+    )
 
 
 def run_dirs(cwd: Path) -> list[Path]:

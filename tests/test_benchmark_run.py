@@ -61,8 +61,7 @@ def grid_dir(tmp_path: Path) -> Path:
 
 def grid(*configs: str, seeds: tuple[str, ...] = ("1", "2")) -> list[str]:
     """The stand-in script on one env for each config and seed, 2 workers."""
-    return ["--scripts", "train.py", "--configs", *configs, "--env-ids", "Toy-v0", "--seeds", *seeds,
-            "--workers", "2"]
+    return ["--scripts", "train.py", "--configs", *configs, "--env-ids", "Toy-v0", "--seeds", *seeds, "--workers", "2"]
 
 
 GRID = grid("fast.toml", "slow.toml")

@@ -27,7 +27,13 @@ def test_defaults_are_table_3_vsop_column():
     a = vsop.Args()
     assert (a.total_timesteps, a.num_envs, a.num_steps, a.learning_rate, a.adam_eps) == (3_000_000, 1, 2048, 2e-4, 1e-8)
     assert (a.gamma, a.gae_lambda, a.num_minibatches, a.update_epochs) == (0.99, 0.61, 32, 9)
-    assert (a.max_grad_norm, a.width, a.activation, a.dropout_rate, a.num_weight_decay) == (7.1, 256, "relu", 0.025, 2048)
+    assert (a.max_grad_norm, a.width, a.activation, a.dropout_rate, a.num_weight_decay) == (
+        7.1,
+        256,
+        "relu",
+        0.025,
+        2048,
+    )
     assert (a.vf_coef, a.ent_coef, a.anneal_lr, a.norm_obs, a.norm_reward) == (0.5, 0.0, True, True, True)
     assert a.spectral_norm and a.thompson and a.relu_advantage and not a.bootstrap_truncated
     assert a.env_id == "HalfCheetah-v4"
@@ -35,19 +41,22 @@ def test_defaults_are_table_3_vsop_column():
 
 def test_config_file_then_command_line(tmp_path):
     cfg = tmp_path / "c.toml"
-    cfg.write_text('learning_rate = 5.5e-4\nnum_minibatches = 2\nspectral_norm = false\nnum_weight_decay = 1024\n')
+    cfg.write_text("learning_rate = 5.5e-4\nnum_minibatches = 2\nspectral_norm = false\nnum_weight_decay = 1024\n")
     args = vsop.parse_args(["--config", str(cfg), "--num-minibatches", "4"])
     assert args.learning_rate == 5.5e-4 and args.num_minibatches == 4 and not args.spectral_norm
     assert args.num_weight_decay == 1024.0 and isinstance(args.num_weight_decay, float)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("learnin_rate = 1e-3\n", "unknown key 'learnin_rate'"),
-    ("num_steps = 2.5\n", "num_steps = 2.5 is not of type int"),
-    ('activation = "gelu"\n', "activation = 'gelu' is not of type 'relu' | 'tanh'"),
-    ("thompson = 1\n", "thompson = 1 is not of type bool"),
-    ("num_steps = \n", "malformed config file"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("learnin_rate = 1e-3\n", "unknown key 'learnin_rate'"),
+        ("num_steps = 2.5\n", "num_steps = 2.5 is not of type int"),
+        ('activation = "gelu"\n', "activation = 'gelu' is not of type 'relu' | 'tanh'"),
+        ("thompson = 1\n", "thompson = 1 is not of type bool"),
+        ("num_steps = \n", "malformed config file"),
+    ],
+)
 def test_config_errors_name_the_problem(tmp_path, text, message):
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text)
@@ -73,14 +82,32 @@ def test_ablation_configs_are_table_2_columns():
         return vsop.load_config(str(vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml"))
 
     s = cfg("vsop_no_spectral")
-    assert not s["spectral_norm"] and (s["learning_rate"], s["gae_lambda"], s["num_minibatches"], s["update_epochs"],
-                                       s["max_grad_norm"], s["dropout_rate"]) == (5.5e-4, 0.93, 2, 6, 8.5, 0.005)
+    assert not s["spectral_norm"] and (
+        s["learning_rate"],
+        s["gae_lambda"],
+        s["num_minibatches"],
+        s["update_epochs"],
+        s["max_grad_norm"],
+        s["dropout_rate"],
+    ) == (5.5e-4, 0.93, 2, 6, 8.5, 0.005)
     t = cfg("vsop_no_thompson")
-    assert not t["thompson"] and (t["learning_rate"], t["gae_lambda"], t["num_minibatches"], t["update_epochs"],
-                                  t["max_grad_norm"], t["dropout_rate"]) == (2.5e-4, 0.76, 32, 8, 7.2, 0.05)
+    assert not t["thompson"] and (
+        t["learning_rate"],
+        t["gae_lambda"],
+        t["num_minibatches"],
+        t["update_epochs"],
+        t["max_grad_norm"],
+        t["dropout_rate"],
+    ) == (2.5e-4, 0.76, 32, 8, 7.2, 0.05)
     r = cfg("vsop_no_relu")
-    assert not r["relu_advantage"] and (r["learning_rate"], r["gae_lambda"], r["num_minibatches"], r["update_epochs"],
-                                        r["max_grad_norm"], r["dropout_rate"]) == (7.5e-4, 0.99, 1, 5, 8.5, 0.025)
+    assert not r["relu_advantage"] and (
+        r["learning_rate"],
+        r["gae_lambda"],
+        r["num_minibatches"],
+        r["update_epochs"],
+        r["max_grad_norm"],
+        r["dropout_rate"],
+    ) == (7.5e-4, 0.99, 1, 5, 8.5, 0.025)
 
 
 # ---------------------------------------------------------------- loss
@@ -266,8 +293,9 @@ def test_log_prob_and_entropy_match_torch_normal():
     torch.manual_seed(1)
     sampled, mean = agent.act(obs)
     assert torch.allclose(mean, dist.mean)
-    assert torch.allclose(vsop.gaussian_log_prob(sampled, mean, agent.actor_logstd), dist.log_prob(sampled).sum(-1),
-                          atol=1e-5)
+    assert torch.allclose(
+        vsop.gaussian_log_prob(sampled, mean, agent.actor_logstd), dist.log_prob(sampled).sum(-1), atol=1e-5
+    )
 
 
 def test_thompson_sampling_uses_a_fresh_mask_per_action():
@@ -306,8 +334,9 @@ def rollout(env_id, **overrides):
     next_obs, _ = envs.reset(seed=0)
     episodes = []
     with torch.inference_mode():
-        batch, _ = vsop.collect_rollout(agent, envs, next_obs, args, torch.device("cpu"),
-                                        lambda step, r, length: episodes.append((step, r, length)))
+        batch, _ = vsop.collect_rollout(
+            agent, envs, next_obs, args, torch.device("cpu"), lambda step, r, length: episodes.append((step, r, length))
+        )
         values, next_values = vsop.posterior_values(agent, batch, args)
     envs.close()
     return args, agent, batch, values, next_values, episodes
@@ -325,12 +354,14 @@ def test_no_transition_from_a_reset_step_enters_the_batch():
 
 
 def test_truncation_is_done_by_default_and_bootstrapped_on_request():
-    _, _, batch, values, next_values, _ = rollout("tests.envs:CountingTruncated-v0", norm_obs=False,
-                                                  norm_reward=False, dropout_rate=0.0)
+    _, _, batch, values, next_values, _ = rollout(
+        "tests.envs:CountingTruncated-v0", norm_obs=False, norm_reward=False, dropout_rate=0.0
+    )
     assert batch.dones[:, 0].tolist() == [0, 0, 1, 0, 0, 1, 0, 0] and batch.terminated.sum() == 0
     assert next_values[2, 0] == 0.0 and next_values[0, 0] == values[1, 0]
-    _, agent, batch, values, next_values, _ = rollout("tests.envs:CountingTruncated-v0", norm_obs=False,
-                                                      norm_reward=False, dropout_rate=0.0, bootstrap_truncated=True)
+    _, agent, batch, values, next_values, _ = rollout(
+        "tests.envs:CountingTruncated-v0", norm_obs=False, norm_reward=False, dropout_rate=0.0, bootstrap_truncated=True
+    )
     with torch.inference_mode():
         final_value = agent.get_value(torch.tensor([[3.0]])).item()  # V of the final observation, time 3
         last_value = agent.get_value(batch.next_obs).item()
@@ -387,5 +418,7 @@ def test_compile_without_a_cpp_compiler_warns_and_runs_uncompiled(monkeypatch, c
     assert capsys.readouterr().err == ""
     monkeypatch.setenv("CXX", "no-such-compiler")
     assert vsop.compile_loss(make_args(), cpu) is vsop.minibatch_loss
-    assert capsys.readouterr().err == ("warning: torch.compile needs the C++ compiler no-such-compiler on the CPU; "
-                                       "running uncompiled (install it, or pass --no-compile)\n")
+    assert capsys.readouterr().err == (
+        "warning: torch.compile needs the C++ compiler no-such-compiler on the CPU; "
+        "running uncompiled (install it, or pass --no-compile)\n"
+    )

@@ -12,10 +12,28 @@ import torch
 from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars, script_env
 
 vsop = load_script("vsop_continuous")
-SHORT = ["--no-compile", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-cuda", "--no-progress"]
-LOGGED = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "charts/learning_rate",
-          "losses/value_loss", "losses/policy_loss", "losses/entropy", "losses/approx_kl",
-          "losses/explained_variance"}
+SHORT = [
+    "--no-compile",
+    "--num-steps",
+    "256",
+    "--num-minibatches",
+    "4",
+    "--update-epochs",
+    "1",
+    "--no-cuda",
+    "--no-progress",
+]
+LOGGED = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/learning_rate",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/explained_variance",
+}
 
 
 def assert_clean_exit(result, code):
@@ -23,14 +41,18 @@ def assert_clean_exit(result, code):
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("env_id, num_envs, extra", [
-    ("Hopper-v4", 1, ["--compile"]),
-    ("Hopper-v5", 2, ["--num-envs", "2", "--async-envs"]),
-])
+@pytest.mark.parametrize(
+    "env_id, num_envs, extra",
+    [
+        ("Hopper-v4", 1, ["--compile"]),
+        ("Hopper-v5", 2, ["--num-envs", "2", "--async-envs"]),
+    ],
+)
 def test_two_iterations_write_every_tag(tmp_path, env_id, num_envs, extra):
     steps = 512 * num_envs
-    result = run_script("vsop_continuous", "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra,
-                        cwd=tmp_path)
+    result = run_script(
+        "vsop_continuous", "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra, cwd=tmp_path
+    )
     assert_clean_exit(result, 0)
     (run_dir,) = run_dirs(tmp_path)
     assert run_dir.name.startswith(f"{env_id}__vsop_continuous__1__")
@@ -83,19 +105,31 @@ def test_bad_input_is_one_line_and_exit_code_2(tmp_path, flags, message):
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
-    result = run_script("vsop_continuous", "--env-id", "Hopper-v4", "--total-timesteps", "256", *SHORT[:-2],
-                        "--cuda", "--no-progress", cwd=tmp_path)
+    result = run_script(
+        "vsop_continuous",
+        "--env-id",
+        "Hopper-v4",
+        "--total-timesteps",
+        "256",
+        *SHORT[:-2],
+        "--cuda",
+        "--no-progress",
+        cwd=tmp_path,
+    )
     assert_clean_exit(result, 0)
     assert "warning: CUDA is not available; running on the CPU" in result.stderr
 
 
 def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path):
-    result = run_script("vsop_continuous", "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024",
-                        *SHORT, cwd=tmp_path)
+    result = run_script(
+        "vsop_continuous", "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024", *SHORT, cwd=tmp_path
+    )
     assert_clean_exit(result, 3)
     (run_dir,) = run_dirs(tmp_path)
-    assert (f"vsop_continuous.py: error: non-finite loss at iteration 1; the last finite state is saved to "
-            f"runs/{run_dir.name}/checkpoint.pt") in result.stderr.splitlines()
+    assert (
+        f"vsop_continuous.py: error: non-finite loss at iteration 1; the last finite state is saved to "
+        f"runs/{run_dir.name}/checkpoint.pt"
+    ) in result.stderr.splitlines()
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert state["iteration"] == 0 and state["global_step"] == 0
     assert all(torch.isfinite(v).all() for v in state["agent"].values())
@@ -103,8 +137,14 @@ def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path):
 
 def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
-    proc = subprocess.Popen([sys.executable, str(ROOT / "vsop_continuous.py"), *flags], cwd=tmp_path,
-                            env=script_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "vsop_continuous.py"), *flags],
+        cwd=tmp_path,
+        env=script_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while not list(tmp_path.glob("runs/*/checkpoint.pt")) and time.time() < deadline:
         time.sleep(0.05)
@@ -159,16 +199,34 @@ def test_same_seed_same_returns_and_parameters(tmp_path):
 
 
 def test_save_model_and_evaluate(tmp_path):
-    result = run_script("vsop_continuous", "--env-id", "InvertedPendulum-v4", "--total-timesteps", "512",
-                        "--save-model", "--eval-episodes", "2", *SHORT, cwd=tmp_path)
+    result = run_script(
+        "vsop_continuous",
+        "--env-id",
+        "InvertedPendulum-v4",
+        "--total-timesteps",
+        "512",
+        "--save-model",
+        "--eval-episodes",
+        "2",
+        *SHORT,
+        cwd=tmp_path,
+    )
     assert_clean_exit(result, 0)
     (run_dir,) = run_dirs(tmp_path)
     assert (run_dir / "model.pt").is_file()
     evals = scalars(run_dir)["eval/episodic_return"]
     assert len(evals) == 2 and "eval: mean episodic_return=" in result.stdout
     # deterministic policy, frozen statistics: evaluating the saved model again gives the same returns
-    again = run_script("vsop_continuous", "--eval-only", "--resume", str(run_dir / "model.pt"), "--eval-episodes", "2",
-                       "--no-cuda", cwd=tmp_path)
+    again = run_script(
+        "vsop_continuous",
+        "--eval-only",
+        "--resume",
+        str(run_dir / "model.pt"),
+        "--eval-episodes",
+        "2",
+        "--no-cuda",
+        cwd=tmp_path,
+    )
     assert_clean_exit(again, 0)
     assert [v for _, v in scalars(run_dir)["eval/episodic_return"]][-2:] == [v for _, v in evals]
     not_a_checkpoint = run_script("vsop_continuous", "--resume", str(run_dir / "model.pt"), "--no-cuda", cwd=tmp_path)
@@ -177,23 +235,38 @@ def test_save_model_and_evaluate(tmp_path):
 
 
 def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
-    result = run_script("vsop_continuous", "--env-id", "InvertedPendulum-v4", "--total-timesteps", "256",
-                        "--capture-video", "--eval-episodes", "2", *SHORT, cwd=tmp_path)
+    result = run_script(
+        "vsop_continuous",
+        "--env-id",
+        "InvertedPendulum-v4",
+        "--total-timesteps",
+        "256",
+        "--capture-video",
+        "--eval-episodes",
+        "2",
+        *SHORT,
+        cwd=tmp_path,
+    )
     assert_clean_exit(result, 0)
     (run_dir,) = run_dirs(tmp_path)
     videos = tmp_path / "videos" / run_dir.name
-    assert sorted(p.name for p in (videos / "eval-256").iterdir()) == ["rl-video-episode-0.mp4",
-                                                                     "rl-video-episode-1.mp4"]
+    assert sorted(p.name for p in (videos / "eval-256").iterdir()) == [
+        "rl-video-episode-0.mp4",
+        "rl-video-episode-1.mp4",
+    ]
     assert (videos / "train-0" / "rl-video-episode-0.mp4").stat().st_size > 1000
 
 
 def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "glfw")  # no display here: glfw cannot make a context
-    result = run_script("vsop_continuous", "--env-id", "InvertedPendulum-v4", "--capture-video", "--no-cuda",
-                        cwd=tmp_path)
+    result = run_script(
+        "vsop_continuous", "--env-id", "InvertedPendulum-v4", "--capture-video", "--no-cuda", cwd=tmp_path
+    )
     assert_clean_exit(result, 2)
-    assert ("vsop_continuous.py: error: cannot render InvertedPendulum-v4 with MUJOCO_GL=glfw (FatalError); "
-            "set MUJOCO_GL=egl or MUJOCO_GL=osmesa") in result.stderr
+    assert (
+        "vsop_continuous.py: error: cannot render InvertedPendulum-v4 with MUJOCO_GL=glfw (FatalError); "
+        "set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+    ) in result.stderr
 
 
 def test_progress_bar_or_plain_lines(tmp_path):

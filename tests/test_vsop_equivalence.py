@@ -60,9 +60,14 @@ def plain_state(plain):
             prefix = f"{name}.{3 * i}"
             if i < len(layers) - 1:
                 estimate = layer.parametrizations.weight[0]
-                state.update({f"{prefix}.layer.weight": layer.parametrizations.weight.original,
-                              f"{prefix}.layer.bias": layer.bias, f"{prefix}.u": estimate._u,
-                              f"{prefix}.v": estimate._v})
+                state.update(
+                    {
+                        f"{prefix}.layer.weight": layer.parametrizations.weight.original,
+                        f"{prefix}.layer.bias": layer.bias,
+                        f"{prefix}.u": estimate._u,
+                        f"{prefix}.v": estimate._v,
+                    }
+                )
             else:
                 state.update({f"{prefix}.weight": layer.weight, f"{prefix}.bias": layer.bias})
     return state
@@ -99,8 +104,10 @@ def plain_gae(rewards, values, next_values, dones, gamma, lam):
 
 def plain_iteration(agent, args, seed):
     """One iteration of a PlainAgent."""
-    envs = gym.vector.SyncVectorEnv([vsop.make_env(args.env_id, i, args) for i in range(args.num_envs)],
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    envs = gym.vector.SyncVectorEnv(
+        [vsop.make_env(args.env_id, i, args) for i in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
     next_obs, _ = envs.reset(seed=seed)
     T, E = args.num_steps, args.num_envs
     obs = torch.zeros((T, E, envs.single_observation_space.shape[0]))
@@ -115,8 +122,7 @@ def plain_iteration(agent, args, seed):
         masks = [torch.empty(T, args.width).bernoulli_(1 - args.dropout_rate) for _ in range(2)]
         for t in range(T):
             obs[t] = torch.tensor(next_obs, dtype=torch.float32)
-            mean = plain_mlp_forward(obs[t], actor_layers, args.dropout_rate, train=True,
-                                     masks=[m[t] for m in masks])
+            mean = plain_mlp_forward(obs[t], actor_layers, args.dropout_rate, train=True, masks=[m[t] for m in masks])
             dist = torch.distributions.Normal(mean, std)
             action = mean + std * torch.randn_like(mean)
             actions[t], logprobs[t] = action, dist.log_prob(action).sum(-1)
@@ -127,12 +133,16 @@ def plain_iteration(agent, args, seed):
         v = plain_mlp_forward(all_obs, critic_layers, args.dropout_rate, train=True).squeeze(-1).numpy()
     envs.close()
     values = v[: T * E].reshape(T, E)
-    next_values = np.concatenate([values[1:], v[None, T * E:]]) * (1.0 - dones)
+    next_values = np.concatenate([values[1:], v[None, T * E :]]) * (1.0 - dones)
     advantages = plain_gae(rewards, values, next_values, dones, args.gamma, args.gae_lambda)
     returns = advantages + values
 
-    optimizer = torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps,
-                                  weight_decay=(1 - args.dropout_rate) / (2 * args.num_weight_decay))
+    optimizer = torch.optim.AdamW(
+        agent.parameters(),
+        lr=args.learning_rate,
+        eps=args.adam_eps,
+        weight_decay=(1 - args.dropout_rate) / (2 * args.num_weight_decay),
+    )
     b_obs, b_actions = obs.reshape(T * E, -1), actions.reshape(T * E, -1)
     b_logprobs = logprobs.reshape(-1)
     b_adv = torch.tensor(advantages, dtype=torch.float32).reshape(-1)
@@ -142,7 +152,7 @@ def plain_iteration(agent, args, seed):
     for _ in range(args.update_epochs):
         perm = torch.randperm(T * E)
         for start in range(0, T * E, minibatch_size):
-            mb = perm[start: start + minibatch_size]
+            mb = perm[start : start + minibatch_size]
             mean = plain_mlp_forward(b_obs[mb], weights(agent.actor), args.dropout_rate, train=True)
             dist = torch.distributions.Normal(mean, agent.actor_logstd.exp())
             newlogprob = dist.log_prob(b_actions[mb]).sum(-1)
@@ -159,8 +169,13 @@ def plain_iteration(agent, args, seed):
     with torch.no_grad():
         logratio = newlogprob - b_logprobs[mb]
         approx_kl = ((logratio.exp() - 1) - logratio).mean().item()
-    return {"obs": b_obs, "logprobs": b_logprobs, "advantages": advantages, "losses": losses[-1],
-            "approx_kl": approx_kl}
+    return {
+        "obs": b_obs,
+        "logprobs": b_logprobs,
+        "advantages": advantages,
+        "losses": losses[-1],
+        "approx_kl": approx_kl,
+    }
 
 
 def optimised_iteration(agent, args, seed):
@@ -169,21 +184,39 @@ def optimised_iteration(agent, args, seed):
     optimizer = vsop.make_optimizer(agent, args)
     cpu = torch.device("cpu")
     batch, values, advantages, _ = vsop.rollout_and_advantages(agent, envs, next_obs, args, cpu, lambda *episode: None)
-    stats = vsop.update(agent, optimizer, batch, torch.as_tensor(advantages, dtype=torch.float32),
-                        torch.as_tensor(advantages + values, dtype=torch.float32), args, 1,
-                        vsop.compile_loss(args, cpu))
+    stats = vsop.update(
+        agent,
+        optimizer,
+        batch,
+        torch.as_tensor(advantages, dtype=torch.float32),
+        torch.as_tensor(advantages + values, dtype=torch.float32),
+        args,
+        1,
+        vsop.compile_loss(args, cpu),
+    )
     envs.close()
-    return {"obs": batch.obs.reshape(-1, batch.obs.shape[-1]), "logprobs": batch.logprobs.reshape(-1),
-            "advantages": advantages, "losses": (stats["policy_loss"].item(), stats["value_loss"].item()),
-            "approx_kl": stats["approx_kl"].item()}
+    return {
+        "obs": batch.obs.reshape(-1, batch.obs.shape[-1]),
+        "logprobs": batch.logprobs.reshape(-1),
+        "advantages": advantages,
+        "losses": (stats["policy_loss"].item(), stats["value_loss"].item()),
+        "approx_kl": stats["approx_kl"].item(),
+    }
 
 
 @pytest.mark.parametrize("num_envs, compile", [(1, True), (1, False), (2, False)])
 def test_optimised_iteration_equals_plain_iteration(num_envs, compile):
     if compile and shutil.which(os.environ.get("CXX", "g++")) is None:
         pytest.skip("torch.compile on the CPU needs a C++ compiler")
-    args = dataclasses.replace(vsop.Args(progress=False, cuda=False), env_id="Hopper-v4", num_envs=num_envs,
-                               num_steps=128, num_minibatches=4, update_epochs=2, compile=compile)
+    args = dataclasses.replace(
+        vsop.Args(progress=False, cuda=False),
+        env_id="Hopper-v4",
+        num_envs=num_envs,
+        num_steps=128,
+        num_minibatches=4,
+        update_epochs=2,
+        compile=compile,
+    )
     torch.manual_seed(3)
     agent = vsop.Agent(11, 3, args)
     plain_agent = PlainAgent(agent)
