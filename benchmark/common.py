@@ -192,23 +192,22 @@ def read_ledger(path: Path) -> dict[str, dict]:
 def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[int, float, float]]]:
     """All points of the given scalar tags in a run folder: {tag: [(step, wall_time, value), ...]}.
 
-    Several event files in one folder (a resumed run) are merged; points are
-    sorted by step. Tags that the run never wrote map to an empty list.
+    The folder is read as one: its event files in the order they were written,
+    by one accumulator, so that the purge step a resumed run writes (tensorboard
+    drops what a killed run logged at or after it) applies to the earlier files
+    too and no step is counted twice.  Points are sorted by step.  Tags that the
+    run never wrote map to an empty list.
     """
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     out: dict[str, list[tuple[int, float, float]]] = {tag: [] for tag in tags}
-    files = sorted(p for p in run_dir.iterdir() if p.name.startswith(EVENT_FILE_PREFIX))
-    for f in files:
-        # size_guidance 0 keeps every point instead of tensorboard's default reservoir sample.
-        acc = EventAccumulator(str(f), size_guidance={"scalars": 0})
-        acc.Reload()
-        available = set(acc.Tags().get("scalars", []))
-        for tag in tags:
-            if tag in available:
-                out[tag].extend((e.step, e.wall_time, float(e.value)) for e in acc.Scalars(tag))
+    # size_guidance 0 keeps every point instead of tensorboard's default reservoir sample.
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    available = set(acc.Tags().get("scalars", []))
     for tag in tags:
-        out[tag].sort(key=lambda point: (point[0], point[1]))
+        if tag in available:
+            out[tag] = sorted(((e.step, e.wall_time, float(e.value)) for e in acc.Scalars(tag)), key=lambda p: p[:2])
     return out
 
 
