@@ -20,6 +20,7 @@ import collections
 import contextlib
 import copy
 import dataclasses
+import datetime
 import difflib
 import importlib.util
 import math
@@ -33,9 +34,10 @@ import time
 import tomllib
 import types
 import typing
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -52,7 +54,9 @@ SCRIPT = Path(__file__).stem
 
 @dataclass
 class Args:
-    exp_name: str = SCRIPT
+    exp_name: Annotated[
+        str, tyro.conf.arg(help_behavior_hint=f"(default: the --config file's name, else {SCRIPT})")
+    ] = SCRIPT
     """the name of this experiment; part of the run folder's name"""
     seed: int = 1
     """seed of the experiment"""
@@ -74,8 +78,10 @@ class Args:
     """the wandb entity (team)"""
     capture_video: bool = False
     """record videos of the evaluation episodes (and of training env 0) to videos/{run_name}/"""
-    progress: bool = field(default_factory=sys.stdout.isatty)
-    """show a progress bar (default: when stdout is a terminal); plain log lines otherwise"""
+    progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
+        default_factory=sys.stdout.isatty
+    )
+    """show a progress bar; plain log lines otherwise"""
 
     # Checkpoints and evaluation
     checkpoint_every: int = 10
@@ -84,7 +90,7 @@ class Args:
     """continue the run of this checkpoint (the file or its run folder)"""
     save_model: bool = False
     """write runs/{run_name}/model.pt at the end"""
-    eval_episodes: int = 0
+    eval_episodes: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, with --eval-only 10)")] = 0
     """evaluate the final policy deterministically for this many episodes"""
     eval_only: bool = False
     """only evaluate the policy of --resume, no training"""
@@ -127,7 +133,7 @@ class Args:
     norm_reward: bool = True
     """scale rewards by the running std of the discounted return (clipped to +-10)"""
     bootstrap_truncated: bool = False
-    """bootstrap truncated episodes with the critic's value of the final observation (default: treat as done)"""
+    """bootstrap truncated episodes with the critic's value of the final observation instead of treating them as ends"""
 
     # Network and approximate Bayesian inference
     width: int = 256
@@ -146,198 +152,14 @@ class Args:
     """the number of posterior value samples averaged for GAE"""
 
 
-class UsageError(Exception):
-    """Bad input: reported as one line and exit code 2, before any training."""
-
-
-class Diverged(Exception):
-    """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
-
-
-# ---------------------------------------------------------------- configuration
-
-
-def load_config(path: str) -> dict:
-    """Read a TOML file of Args fields, checking every key and the type of every value."""
-    try:
-        with open(path, "rb") as f:
-            values = tomllib.load(f)
-    except FileNotFoundError:
-        raise UsageError(f"config file not found: {path}") from None
-    except OSError as e:
-        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise UsageError(f"malformed config file {path}: {e}") from None
-    fields = {f.name: f for f in dataclasses.fields(Args)}
-    hints = typing.get_type_hints(Args)
-    for key, value in values.items():
-        if key not in fields or key == "config":
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
-        if not _has_type(value, hints[key]):
-            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
-        if hints[key] is float:  # TOML writes 2048 for 2048.0
-            values[key] = float(value)
-    return values
-
-
-def _has_type(value, hint) -> bool:
-    if typing.get_origin(hint) is Literal:
-        return value in typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, hint)
-
-
-def _type_name(hint) -> str:
-    if typing.get_origin(hint) is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(hint))
-    return getattr(hint, "__name__", str(hint))
-
-
-# settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "capture_video")
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults."""
-    args = tyro.cli(Args, args=argv)
-    defaults = Args()
-    if args.resume is not None:
-        saved = load_checkpoint(args.resume)[1]["args"]
-        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
-        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    if args.config is not None:
-        defaults = dataclasses.replace(defaults, **load_config(args.config))
-    if args.resume is not None or args.config is not None:
-        args = tyro.cli(Args, args=argv, default=defaults)
-    return args
-
-
-def validate_args(args: Args) -> None:
-    """Reject settings that cannot train, before anything is built."""
-    for name in (
-        "total_timesteps",
-        "num_envs",
-        "num_steps",
-        "num_minibatches",
-        "update_epochs",
-        "width",
-        "num_advantage_samples",
-        "torch_threads",
-    ):
-        if getattr(args, name) <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("learning_rate", "num_weight_decay", "max_grad_norm", "adam_eps"):
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+def validate_algorithm_args(args: Args) -> None:
+    """Reject settings of this algorithm that cannot train (validate_args checks the ones all scripts share)."""
+    if args.num_advantage_samples <= 0:
+        raise UsageError(f"--num-advantage-samples must be positive, got {args.num_advantage_samples}")
+    if not args.num_weight_decay > 0:
+        raise UsageError(f"--num-weight-decay must be positive, got {args.num_weight_decay}")
     if not 0 <= args.dropout_rate < 1:
         raise UsageError(f"--dropout-rate must be in [0, 1), got {args.dropout_rate}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0 <= getattr(args, name) <= 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if args.checkpoint_every < 0 or args.eval_episodes < 0:
-        raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise UsageError(
-            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
-        )
-    if args.total_timesteps < batch_size:
-        raise UsageError(
-            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
-        )
-    if args.eval_only and args.resume is None:
-        raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
-    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
-    if ":" not in args.env_id and env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, gym.registry.keys(), n=3)
-        hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
-
-
-# ---------------------------------------------------------------- environments
-
-
-def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
-    """A thunk building one env; the wrappers live inside each env so that every env keeps its own statistics.
-
-    Episode statistics sit beneath the normalisation, so logged returns are the environment's raw returns.
-    Evaluation envs record every evaluation episode (training envs: env 0, at gymnasium's capped-cubic
-    schedule) and do not scale rewards.
-    """
-
-    def thunk():
-        if multiprocessing.parent_process() is not None:
-            # an AsyncVectorEnv worker: leave Ctrl-C and SIGTERM to the main process, which stops the run
-            # at the end of the iteration and then closes the workers
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, signal.SIG_IGN)
-        env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
-        if len(env.observation_space.shape or ()) != 1:  # a Dict or a many-dimensional Box
-            env = gym.wrappers.FlattenObservation(env)
-        env = gym.wrappers.RecordEpisodeStatistics(env)
-        if video_dir and idx == 0:
-            record = (lambda episode: episode < args.eval_episodes) if evaluation else None  # None: capped cubic
-            env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=record)
-        env = gym.wrappers.ClipAction(env)
-        if args.norm_obs:
-            env = gym.wrappers.NormalizeObservation(env)
-            env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)
-        if args.norm_reward and not evaluation:
-            env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
-            env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
-        return env
-
-    return thunk
-
-
-def make_envs(
-    args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False
-) -> gym.vector.VectorEnv:
-    """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
-    try:
-        probe = gym.make(args.env_id)
-    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
-        raise UsageError(f"cannot make environment {args.env_id!r}: {type(e).__name__}: {e}") from None
-    spaces = probe.observation_space, probe.action_space
-    probe.close()
-    if not isinstance(spaces[1], gym.spaces.Box):
-        raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box")
-    leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
-    if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
-        raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
-    if video_dir:
-        check_rendering(args.env_id)
-    thunks = [make_env(args.env_id, i, args, video_dir, evaluation) for i in range(num_envs)]
-    vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
-    # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
-    return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
-
-
-def check_rendering(env_id: str) -> None:
-    """Render one frame now, so that a missing renderer is an error before training, not after it."""
-    if importlib.util.find_spec("moviepy") is None:
-        raise UsageError("--capture-video needs moviepy: pip install moviepy")
-    # torch's optimisers load triton lazily; its LLVM must be loaded before Mesa's EGL loads its own LLVM,
-    # or the process crashes when the optimiser is built
-    import torch._dynamo  # noqa: F401
-
-    try:
-        env = gym.make(env_id, render_mode="rgb_array")
-        env.reset(seed=0)
-        env.render()
-        env.close()
-    except Exception as e:
-        raise UsageError(
-            f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-            f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
-        ) from None
 
 
 # ---------------------------------------------------------------- network
@@ -538,23 +360,29 @@ def gae(
 
 @dataclass
 class Batch:
-    """One rollout, shaped [num_steps, num_envs, ...]."""
+    """One rollout, shaped [num_steps, num_envs, ...], and the values and advantages computed from it."""
 
     obs: torch.Tensor
     actions: torch.Tensor
-    logprobs: torch.Tensor
+    logprobs: torch.Tensor  # under the policy each action was sampled from
     rewards: np.ndarray
     dones: np.ndarray  # the episode ended at this step (terminated or truncated)
     terminated: np.ndarray
     next_obs: torch.Tensor  # the observation after the last step
     final_obs: list[tuple[int, int, np.ndarray]]  # (step, env, final observation) of bootstrapped truncations
+    values: np.ndarray | None = None  # V(obs), set with the advantages by rollout_and_advantages
+    advantages: np.ndarray | None = None
+
+    @property
+    def returns(self) -> np.ndarray:
+        """The lambda-returns, the critic's regression targets."""
+        return self.advantages + self.values
 
 
 def collect_rollout(
     agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
 ) -> tuple[Batch, np.ndarray]:
-    """Run num_steps steps in every env. With Thompson sampling the actor stays in training mode,
-    so each step acts under a freshly sampled dropout mask."""
+    """Run num_steps steps in every env with actions sampled from the agent's policy."""
     T, E = args.num_steps, args.num_envs
     obs = np.empty((T,) + next_obs.shape, dtype=np.float32)
     actions, means = [], []
@@ -580,12 +408,10 @@ def collect_rollout(
     return Batch(obs, actions, logprobs, rewards, dones, terminated, next_obs_t, final_obs), next_obs
 
 
-def posterior_values(agent: Agent, batch: Batch, args: Args) -> tuple[np.ndarray, np.ndarray]:
-    """Values of every state in the batch and of the state after each step.
+def values_for_gae(batch: Batch, value_fn) -> tuple[np.ndarray, np.ndarray]:
+    """Values of every state in the batch and of the state after each step (0 where that state is terminal).
 
-    Each sample evaluates all states in one forward, i.e. under one dropout mask: one posterior sample of
-    the value function. GAE is linear in the values, so averaging K samples of values is averaging K
-    samples of advantages.
+    value_fn maps a tensor of observations to their values; it sees every state of the batch in one call.
     """
     T, E = batch.rewards.shape
     rows = [batch.obs.reshape(T * E, -1), batch.next_obs]
@@ -593,8 +419,7 @@ def posterior_values(agent: Agent, batch: Batch, args: Args) -> tuple[np.ndarray
         rows.append(
             torch.as_tensor(np.stack([o for _, _, o in batch.final_obs]), dtype=torch.float32, device=batch.obs.device)
         )
-    rows = torch.cat(rows)
-    v = torch.stack([agent.get_value(rows) for _ in range(args.num_advantage_samples)]).mean(0).cpu().numpy()
+    v = value_fn(torch.cat(rows)).cpu().numpy()
     values = v[: T * E].reshape(T, E)
     next_values = np.concatenate([values[1:], v[None, T * E : T * E + E]])
     next_values[batch.dones == 1] = 0.0
@@ -603,19 +428,32 @@ def posterior_values(agent: Agent, batch: Batch, args: Args) -> tuple[np.ndarray
     return values, next_values
 
 
+def posterior_value(agent: Agent, obs: torch.Tensor, args: Args) -> torch.Tensor:
+    """The mean of num_advantage_samples posterior samples of the value function at obs.
+
+    Each sample is one forward pass over all of obs, i.e. one dropout mask for every state. GAE is linear in
+    the values, so averaging K samples of values is averaging K samples of advantages.
+    """
+    return torch.stack([agent.get_value(obs) for _ in range(args.num_advantage_samples)]).mean(0)
+
+
 def rollout_and_advantages(
     agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
-) -> tuple[Batch, np.ndarray, np.ndarray, np.ndarray]:
-    """Collect a rollout and its GAE advantages; returns the batch, its values, advantages and the next obs."""
+) -> tuple[Batch, np.ndarray]:
+    """Collect a rollout and its GAE advantages; returns the batch and the next observation.
+
+    With Thompson sampling the actor stays in training mode, so each step acts under a freshly sampled
+    dropout mask, i.e. a fresh sample of the policy from the posterior.
+    """
     agent.train(args.thompson)
     # one power iteration per normalised layer for the whole rollout and its value samples
     with torch.inference_mode(), fixed_spectral_norm(agent):
-        # with Thompson sampling, the actor's dropout masks of every step, drawn at once
+        # the actor's dropout masks of every step, drawn at once
         with presampled_masks(agent.actor_mean, args.num_steps, device):
             batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
-        values, next_values = posterior_values(agent, batch, args)
-    advantages = gae(batch.rewards, values, next_values, batch.dones, args.gamma, args.gae_lambda)
-    return batch, values, advantages, next_obs
+        batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))
+    batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
+    return batch, next_obs
 
 
 def minibatch_loss(
@@ -648,29 +486,25 @@ def compile_loss(args: Args, device: torch.device):
 
 
 def update(
-    agent: Agent,
-    optimizer: torch.optim.Optimizer,
-    batch: Batch,
-    advantages: torch.Tensor,
-    returns: torch.Tensor,
-    args: Args,
-    iteration: int,
-    loss_fn=minibatch_loss,
+    agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
 ) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient.
 
-    loss_fn is minibatch_loss or its compiled version (compile_loss).
+    loss_fn is minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
     """
     agent.train()
+    device = batch.obs.device
     obs = batch.obs.reshape(-1, batch.obs.shape[-1])
     actions = batch.actions.reshape(-1, batch.actions.shape[-1])
-    old_logprobs, advantages, returns = batch.logprobs.reshape(-1), advantages.reshape(-1), returns.reshape(-1)
+    advantages = torch.as_tensor(batch.advantages.reshape(-1), dtype=torch.float32, device=device)
+    returns = torch.as_tensor(batch.returns.reshape(-1), dtype=torch.float32, device=device)
+    old_logprobs = batch.logprobs.reshape(-1)
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
     params = list(agent.parameters())
     for _ in range(args.update_epochs):
         # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
-        perm = torch.randperm(batch_size, device=obs.device)
+        perm = torch.randperm(batch_size, device=device)
         shuffled = [t[perm] for t in (obs, actions, advantages, returns, old_logprobs)]
         for start in range(0, batch_size, minibatch_size):
             mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
@@ -691,6 +525,401 @@ def update(
         logratio = logprob - mb_old_logprobs
         approx_kl = ((logratio.exp() - 1) - logratio).mean()
     return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy_loss, "approx_kl": approx_kl}
+
+
+def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
+    """What is logged as histograms/: the advantages, and what the policy gradient sees of them."""
+    return {"advantages": batch.advantages, "relu_advantages": np.maximum(batch.advantages, 0.0)}
+
+
+# ---------------------------------------------------------------- main
+
+
+def main(args: Args) -> int:
+    """Train, or with --eval-only evaluate; returns the exit code: 0 when the run has finished, EXIT_STOPPED
+    when a signal stopped it early (its checkpoint resumes it)."""
+    validate_args(args)
+    if args.resume is not None:
+        checkpoint_path, checkpoint = load_checkpoint(args.resume)
+        run_dir = checkpoint_path.parent
+    else:
+        checkpoint, run_dir = None, Path("runs", new_run_name(args))
+    run_name = run_dir.name
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = select_device(args)
+    video_dir = None
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
+        warn_if_software_rendering()
+        if not args.eval_only:
+            video_dir = new_video_dir(run_name, "train", checkpoint["global_step"] if checkpoint else 0)
+    envs = make_envs(args, args.num_envs, video_dir)
+    agent = Agent(
+        int(np.prod(envs.single_observation_space.shape)), int(np.prod(envs.single_action_space.shape)), args
+    ).to(device)
+    optimizer = make_optimizer(agent, args)
+    loss_fn = compile_loss(args, device)
+    global_step, start_iteration = 0, 1
+    if checkpoint is not None:
+        if not args.eval_only and "optimizer" not in checkpoint:
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
+        try:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+        except (RuntimeError, ValueError):
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
+        global_step = checkpoint["global_step"]
+        if args.eval_only:
+            envs.close()
+            run_evaluation(agent, args, run_name, run_dir, checkpoint["env_statistics"], device, global_step)
+            return 0
+        start_iteration = checkpoint["iteration"] + 1
+        if start_iteration > num_iterations:
+            envs.close()
+            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
+            return 0
+    print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
+    lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
+
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=dataclasses.asdict(args),
+            name=run_name,
+            id=run_name,
+            resume="allow",
+            save_code=True,
+        )
+    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
+    checkpoint_path = run_dir / "checkpoint.pt"
+    stop = StopRequest()
+    progress = Progress(args, num_iterations, global_step)
+
+    def on_episode(step: int, episodic_return: float, length: int) -> None:
+        episode_step = global_step + (step + 1) * args.num_envs
+        progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+        writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+        writer.add_scalar("charts/episodic_length", length, episode_step)
+        progress.episode(episodic_return)
+
+    next_obs, _ = envs.reset(seed=args.seed + start_iteration - 1)
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            # the last finite state, restored if this iteration diverges
+            last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
+            if args.anneal_lr:
+                optimizer.param_groups[0]["lr"] = lr_at(iteration)
+            batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device, on_episode)
+            global_step += batch_size
+            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+            if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                raise Diverged(f"non-finite parameters at iteration {iteration}")
+
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            for name, value in stats.items():
+                writer.add_scalar(f"losses/{name}", value.item(), global_step)
+            writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
+            for name, values in advantage_histograms(batch).items():
+                writer.add_histogram(f"histograms/{name}", values, global_step)
+            sps = progress.iteration(iteration, global_step)
+            if sps is not None:
+                writer.add_scalar("charts/SPS", sps, global_step)
+
+            stopping = stop.requested and iteration < num_iterations
+            if stopping or (
+                args.checkpoint_every and (iteration % args.checkpoint_every == 0 or iteration == num_iterations)
+            ):
+                save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
+            if stopping:
+                progress.print(
+                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                    f"continue with --resume {run_dir}"
+                )
+                return EXIT_STOPPED
+        env_stats = env_statistics(envs, args)
+    except Diverged as e:
+        agent.load_state_dict(last_finite[0])
+        optimizer.load_state_dict(last_finite[1])
+        save_checkpoint(checkpoint_path, agent, optimizer, envs, args, last_finite[2], iteration - 1)
+        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
+    finally:
+        progress.close()
+        writer.close()
+        envs.close()
+
+    if args.save_model:
+        torch.save(
+            {
+                "script": SCRIPT,
+                "args": dataclasses.asdict(args),
+                "agent": agent.state_dict(),
+                "env_statistics": env_stats,
+                "global_step": global_step,
+            },
+            run_dir / "model.pt",
+        )
+        print(f"model saved to {run_dir / 'model.pt'}")
+    if args.eval_episodes:
+        run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
+    return 0
+
+
+# ==================================================================================================
+# Plumbing: configuration, validation, environments, checkpoints, signals, progress, evaluation.
+# The same in every script of the family (tests/test_script_family.py keeps it so).
+# ==================================================================================================
+
+
+# ---------------------------------------------------------------- errors
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line and exit code 2, before any training."""
+
+
+class Diverged(Exception):
+    """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
+
+
+# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
+# try again later); a finished run exits 0, so a grid runner knows which runs to resume
+EXIT_STOPPED = 75
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def load_config(path: str) -> dict:
+    """Read a TOML file of Args fields, checking every key and the type of every value."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    fields = {f.name: f for f in dataclasses.fields(Args)}
+    hints = typing.get_type_hints(Args)
+    for key, value in values.items():
+        if key not in fields or key == "config":
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
+        if not _has_type(value, hints[key]):
+            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
+        if hints[key] is float:  # TOML writes 2048 for 2048.0
+            values[key] = float(value)
+    return values
+
+
+def _has_type(value, hint) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return value in typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _type_name(hint) -> str:
+    if typing.get_origin(hint) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
+
+
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "capture_video")
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
+
+    A new run with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes.
+    """
+    args = tyro.cli(Args, args=argv)
+    defaults = Args()
+    if args.resume is not None:
+        saved = load_checkpoint(args.resume)[1]["args"]
+        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
+        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
+    elif args.config is not None:
+        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
+    if args.config is not None:
+        defaults = dataclasses.replace(defaults, **load_config(args.config))
+    if args.eval_only:
+        defaults = dataclasses.replace(defaults, eval_episodes=10)
+    if defaults != Args():
+        args = tyro.cli(Args, args=argv, default=defaults)
+    return args
+
+
+def validate_args(args: Args) -> None:
+    """Reject settings that cannot train, before anything is built."""
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "width",
+        "torch_threads",
+    ):
+        if getattr(args, name) <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate", "max_grad_norm", "adam_eps"):
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.checkpoint_every < 0 or args.eval_episodes < 0:
+        raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise UsageError(
+            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
+        )
+    if args.total_timesteps < batch_size:
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
+        )
+    if args.eval_only and args.resume is None:
+        raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
+    validate_algorithm_args(args)
+    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
+    if ":" not in args.env_id and env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, gym.registry.keys(), n=3)
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
+
+
+# ---------------------------------------------------------------- environments
+
+
+def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
+    """A thunk building one env; the wrappers live inside each env so that every env keeps its own statistics.
+
+    Episode statistics sit beneath the normalisation, so logged returns are the environment's raw returns.
+    Evaluation envs record every evaluation episode (training envs: env 0, at gymnasium's capped-cubic
+    schedule) and do not scale rewards.
+    """
+
+    def thunk():
+        if multiprocessing.parent_process() is not None:
+            # an AsyncVectorEnv worker: leave Ctrl-C and SIGTERM to the main process, which stops the run
+            # at the end of the iteration and then closes the workers
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
+            quiet_library_notices()
+        env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
+        if len(env.observation_space.shape or ()) != 1:  # a Dict or a many-dimensional Box
+            env = gym.wrappers.FlattenObservation(env)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        if video_dir and idx == 0:
+            record = (lambda episode: episode < args.eval_episodes) if evaluation else None  # None: capped cubic
+            env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=record)
+        env = gym.wrappers.ClipAction(env)
+        if args.norm_obs:
+            env = gym.wrappers.NormalizeObservation(env)
+            env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)
+        if args.norm_reward and not evaluation:
+            env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
+            env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        return env
+
+    return thunk
+
+
+def make_envs(
+    args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False
+) -> gym.vector.VectorEnv:
+    """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
+    quiet_library_notices()
+    try:
+        probe = gym.make(args.env_id)
+    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
+        raise UsageError(f"cannot make environment {args.env_id!r}: {type(e).__name__}: {e}") from None
+    spaces = probe.observation_space, probe.action_space
+    probe.close()
+    if not isinstance(spaces[1], gym.spaces.Box):
+        raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box")
+    leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
+    if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
+        raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
+    if video_dir:
+        check_rendering(args.env_id)
+    thunks = [make_env(args.env_id, i, args, video_dir, evaluation) for i in range(num_envs)]
+    vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
+    # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
+    return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
+
+
+def quiet_library_notices() -> None:
+    """Silence two notices that repeat for every env made and say nothing about the run: Gymnasium's "out of
+    date" notice for the v4 MuJoCo envs (the paper's versions) and MuJoCo's settotalmass notice (HalfCheetah)."""
+    warnings.filterwarnings("ignore", message=r".*The environment \S+ is out of date", category=DeprecationWarning)
+    if importlib.util.find_spec("mujoco") is None:
+        return
+    import mujoco
+
+    def on_warning(message: str) -> None:
+        if "settotalmass" not in message:
+            print(f"WARNING: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(on_warning)
+
+
+def warn_if_software_rendering() -> None:
+    if not torch.cuda.is_available():
+        print(
+            "warning: without a GPU, MuJoCo renders in software (about 0.1 s a frame); videos slow the run down",
+            file=sys.stderr,
+        )
+
+
+def check_rendering(env_id: str) -> None:
+    """Render one frame now, so that a missing renderer is an error before training, not after it."""
+    if importlib.util.find_spec("moviepy") is None:
+        raise UsageError("--capture-video needs moviepy: pip install moviepy")
+    # torch's optimisers load triton lazily; its LLVM must be loaded before Mesa's EGL loads its own LLVM,
+    # or the process crashes when the optimiser is built
+    import torch._dynamo  # noqa: F401
+
+    try:
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        env.render()
+        env.close()
+    except Exception as e:
+        raise UsageError(
+            f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+            f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+        ) from None
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -776,32 +1005,7 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
-# ---------------------------------------------------------------- evaluation
-
-
-def evaluate(
-    agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device, global_step: int
-) -> list[float]:
-    """Returns of eval_episodes deterministic episodes: the Gaussian mean, dropout off, normalisation frozen."""
-    video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
-    envs = make_envs(dataclasses.replace(args, async_envs=False), 1, video_dir, evaluation=True)
-    set_env_statistics(envs, {k: v for k, v in env_stats.items() if k == "obs_rms"})
-    if args.norm_obs:
-        envs.set_attr("update_running_mean", [False])
-    agent.eval()
-    returns = []
-    obs, _ = envs.reset(seed=args.seed + 10_000)
-    with torch.inference_mode(), fixed_spectral_norm(agent):
-        while len(returns) < args.eval_episodes:
-            action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
-            obs, _, _, _, infos = envs.step(action.cpu().numpy())
-            if "final_info" in infos and "episode" in infos["final_info"]:
-                returns.append(float(infos["final_info"]["episode"]["r"][0]))
-    envs.close()
-    return returns
-
-
-# ---------------------------------------------------------------- main
+# ---------------------------------------------------------------- runs
 
 
 def select_device(args: Args) -> torch.device:
@@ -858,19 +1062,26 @@ class StopRequest:
 
 
 class Progress:
-    """A progress bar on a terminal; otherwise one plain line per iteration."""
+    """A progress bar on a terminal, otherwise one plain line per iteration; also measures the SPS.
+
+    The SPS counts from the end of the first iteration of this invocation, which includes torch.compile's
+    compilation: it is the speed of training, not of start-up.
+    """
 
     def __init__(self, args: Args, num_iterations: int, global_step: int):
-        self.num_iterations, self.batch_size = num_iterations, args.num_envs * args.num_steps
+        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
         self.returns = collections.deque(maxlen=20)
+        self.start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.announced = False  # the expected time has been printed
         self.bar = None
         if args.progress:
             self.bar = tqdm(
-                total=num_iterations * self.batch_size,
+                total=self.total_steps,
                 initial=global_step,
                 unit="step",
                 dynamic_ncols=True,
                 file=sys.stdout,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
             )
 
     def print(self, message: str) -> None:
@@ -882,180 +1093,88 @@ class Progress:
     def episode(self, episodic_return: float) -> None:
         self.returns.append(episodic_return)
 
-    def iteration(self, iteration: int, global_step: int, sps: int) -> None:
+    def iteration(self, iteration: int, global_step: int) -> int | None:
+        """Show the end of an iteration; returns the SPS so far (None after the first iteration)."""
+        now, sps, eta = time.time(), None, "n/a"
+        if self.start is None:
+            self.start = (now, global_step)
+        else:
+            sps = int((global_step - self.start[1]) / (now - self.start[0]))
+            eta = str(datetime.timedelta(seconds=(self.total_steps - global_step) // max(sps, 1)))
+            if not self.announced and global_step < self.total_steps:
+                self.announced = True
+                self.print(f"{sps} SPS: about {eta} for the remaining {self.total_steps - global_step:,} steps")
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         if self.bar is not None:
             self.bar.update(global_step - self.bar.n)
-            self.bar.set_postfix(SPS=sps, mean_return=mean_return)
-            return
-        eta = (self.num_iterations - iteration) * self.batch_size / max(sps, 1)
-        print(
-            f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps}, "
-            f"mean_return(last 20)={mean_return}, ETA={time.strftime('%H:%M:%S', time.gmtime(eta))}",
-            flush=True,
-        )
+            self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        else:
+            print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}",
+                flush=True,
+            )
+        return sps
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
 
 
-def main(args: Args) -> None:
-    validate_args(args)
-    if args.resume is not None:
-        checkpoint_path, checkpoint = load_checkpoint(args.resume)
-        run_dir = checkpoint_path.parent
-    else:
-        checkpoint, run_dir = None, Path("runs", new_run_name(args))
-    run_name = run_dir.name
-    batch_size = args.num_envs * args.num_steps
-    num_iterations = args.total_timesteps // batch_size
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-    device = select_device(args)
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
-
-    video_dir = None
-    if args.capture_video and not args.eval_only:
-        video_dir = new_video_dir(run_name, "train", checkpoint["global_step"] if checkpoint else 0)
-    envs = make_envs(args, args.num_envs, video_dir)
-    agent = Agent(
-        int(np.prod(envs.single_observation_space.shape)), int(np.prod(envs.single_action_space.shape)), args
-    ).to(device)
-    optimizer = make_optimizer(agent, args)
-    loss_fn = compile_loss(args, device)
-    global_step, start_iteration = 0, 1
+def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
+    """One line before training: what runs, where its logs go, and how."""
+    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+    print(
+        f"{SCRIPT}.py: {args.env_id} for {args.total_timesteps:,} steps | exp_name {args.exp_name} | "
+        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
+        f"compile {'on' if compiled else 'off'}",
+        flush=True,
+    )
     if checkpoint is not None:
-        if not args.eval_only and "optimizer" not in checkpoint:
-            envs.close()
-            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
-        try:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-        except (RuntimeError, ValueError):
-            envs.close()
-            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
-        global_step = checkpoint["global_step"]
-        if args.eval_only:
-            envs.close()
-            run_evaluation(agent, args, run_name, run_dir, checkpoint["env_statistics"], device, global_step)
-            return
-        start_iteration = checkpoint["iteration"] + 1
-        if start_iteration > num_iterations:
-            envs.close()
-            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
-            return
-        print(f"resuming {run_dir} at global_step={global_step}; episodes restart from a fresh reset")
+        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
 
-    if args.track:
-        import wandb
 
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=dataclasses.asdict(args),
-            name=run_name,
-            id=run_name,
-            resume="allow",
-            save_code=True,
-        )
-    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
-    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-        )
-    checkpoint_path = run_dir / "checkpoint.pt"
-    stop = StopRequest()
-    progress = Progress(args, num_iterations, global_step)
+def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
 
-    def on_episode(step: int, episodic_return: float, length: int) -> None:
-        episode_step = global_step + (step + 1) * args.num_envs
-        progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-        writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
-        writer.add_scalar("charts/episodic_length", length, episode_step)
-        progress.episode(episodic_return)
+    A resumed run continues the line from the learning rate of its last iteration, so a larger
+    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
+    """
+    start_iteration, start_lr = 1, args.learning_rate
+    if checkpoint is not None and checkpoint["iteration"] > 0:
+        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
+    return lambda iteration: start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
 
-    next_obs, _ = envs.reset(seed=args.seed + start_iteration - 1)
-    start_time, start_step = time.time(), global_step
-    try:
-        for iteration in range(start_iteration, num_iterations + 1):
-            # the last finite state, restored if this iteration diverges
-            last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
-            if args.anneal_lr:
-                optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
-            batch, values, advantages, next_obs = rollout_and_advantages(
-                agent, envs, next_obs, args, device, on_episode
-            )
-            global_step += batch_size
-            returns = advantages + values
-            stats = update(
-                agent,
-                optimizer,
-                batch,
-                torch.as_tensor(advantages, dtype=torch.float32, device=device),
-                torch.as_tensor(returns, dtype=torch.float32, device=device),
-                args,
-                iteration,
-                loss_fn,
-            )
-            if not all(torch.isfinite(p).all() for p in agent.parameters()):
-                raise Diverged(f"non-finite parameters at iteration {iteration}")
 
-            var_returns = np.var(returns)
-            explained_var = np.nan if var_returns == 0 else 1 - np.var(returns - values) / var_returns
-            sps = int((global_step - start_step) / (time.time() - start_time))
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-            for name, value in stats.items():
-                writer.add_scalar(f"losses/{name}", value.item(), global_step)
-            writer.add_scalar("losses/explained_variance", explained_var, global_step)
-            writer.add_scalar("charts/SPS", sps, global_step)
-            writer.add_histogram("histograms/advantages", advantages, global_step)
-            writer.add_histogram("histograms/relu_advantages", np.maximum(advantages, 0.0), global_step)
-            progress.iteration(iteration, global_step, sps)
+def explained_variance(batch: Batch) -> float:
+    """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
+    var_returns = np.var(batch.returns)
+    return np.nan if var_returns == 0 else float(1 - np.var(batch.returns - batch.values) / var_returns)
 
-            stopping = stop.requested and iteration < num_iterations
-            if stopping or (
-                args.checkpoint_every and (iteration % args.checkpoint_every == 0 or iteration == num_iterations)
-            ):
-                save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
-            if stopping:
-                progress.print(
-                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
-                    f"continue with --resume {run_dir}"
-                )
-                return
-        env_stats = env_statistics(envs, args)
-    except Diverged as e:
-        agent.load_state_dict(last_finite[0])
-        optimizer.load_state_dict(last_finite[1])
-        save_checkpoint(checkpoint_path, agent, optimizer, envs, args, last_finite[2], iteration - 1)
-        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
-    finally:
-        progress.close()
-        writer.close()
-        envs.close()
 
-    if args.save_model:
-        torch.save(
-            {
-                "script": SCRIPT,
-                "args": dataclasses.asdict(args),
-                "agent": agent.state_dict(),
-                "env_statistics": env_stats,
-                "global_step": global_step,
-            },
-            run_dir / "model.pt",
-        )
-        print(f"model saved to {run_dir / 'model.pt'}")
-    if args.eval_episodes:
-        run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
+# ---------------------------------------------------------------- evaluation
+
+
+def evaluate(
+    agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device, global_step: int
+) -> list[float]:
+    """Returns of eval_episodes deterministic episodes: the Gaussian mean, dropout off, normalisation frozen."""
+    video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
+    envs = make_envs(dataclasses.replace(args, async_envs=False), 1, video_dir, evaluation=True)
+    set_env_statistics(envs, {k: v for k, v in env_stats.items() if k == "obs_rms"})
+    if args.norm_obs:
+        envs.set_attr("update_running_mean", [False])
+    agent.eval()
+    returns = []
+    obs, _ = envs.reset(seed=args.seed + 10_000)
+    with torch.inference_mode():
+        while len(returns) < args.eval_episodes:
+            action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
+            obs, _, _, _, infos = envs.step(action.cpu().numpy())
+            if "final_info" in infos and "episode" in infos["final_info"]:
+                returns.append(float(infos["final_info"]["episode"]["r"][0]))
+    envs.close()
+    return returns
 
 
 def run_evaluation(
@@ -1064,9 +1183,10 @@ def run_evaluation(
     if not args.eval_episodes:
         raise UsageError("--eval-only needs --eval-episodes N with N > 0")
     returns = evaluate(agent, args, run_name, env_stats, device, global_step)
+    # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
     with SummaryWriter(str(run_dir)) as writer:
-        for episode, episodic_return in enumerate(returns):
-            writer.add_scalar("eval/episodic_return", episodic_return, global_step + episode)
+        for episodic_return in returns:
+            writer.add_scalar("eval/episodic_return", episodic_return, global_step)
     print(
         f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
         f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
@@ -1075,7 +1195,7 @@ def run_evaluation(
 
 if __name__ == "__main__":
     try:
-        main(parse_args())
+        sys.exit(main(parse_args()))
     except UsageError as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -45,6 +45,41 @@ def test_config_file_then_command_line(tmp_path):
     args = vsop.parse_args(["--config", str(cfg), "--num-minibatches", "4"])
     assert args.learning_rate == 5.5e-4 and args.num_minibatches == 4 and not args.spectral_norm
     assert args.num_weight_decay == 1024.0 and isinstance(args.num_weight_decay, float)
+    assert args.exp_name == "c"  # the config file's name, so that reports label the run by it
+    assert vsop.parse_args(["--config", str(cfg), "--exp-name", "mine"]).exp_name == "mine"
+    assert vsop.parse_args([]).exp_name == "vsop_continuous"
+
+
+def test_eval_only_defaults_to_ten_episodes(tmp_path):
+    torch.save({"script": "vsop_continuous", "args": {"seed": 4}}, tmp_path / "model.pt")
+    resume = ["--eval-only", "--resume", str(tmp_path / "model.pt")]
+    assert vsop.parse_args(resume).eval_episodes == 10 and vsop.parse_args(resume).seed == 4
+    assert vsop.parse_args([*resume, "--eval-episodes", "3"]).eval_episodes == 3
+    assert vsop.parse_args([]).eval_episodes == 0
+
+
+def test_track_without_wandb_is_a_usage_error(monkeypatch):
+    find_spec = vsop.importlib.util.find_spec
+    monkeypatch.setattr(vsop.importlib.util, "find_spec", lambda name: None if name == "wandb" else find_spec(name))
+    with pytest.raises(vsop.UsageError, match=r"--track needs wandb: pip install wandb"):
+        vsop.validate_args(make_args(env_id="Hopper-v4", track=True))
+    vsop.validate_args(make_args(env_id="Hopper-v4"))
+
+
+def test_lr_schedule_is_linear_and_an_extended_run_continues_it():
+    args, optimizer = make_args(learning_rate=4e-4), torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
+    fresh = vsop.lr_schedule(args, 4, None, optimizer)
+    assert [fresh(i) for i in range(1, 5)] == pytest.approx([4e-4, 3e-4, 2e-4, 1e-4])
+    # stopped after iteration 2 of 4, resumed with the same budget: the same schedule
+    optimizer.param_groups[0]["lr"] = fresh(2)
+    same = vsop.lr_schedule(args, 4, {"iteration": 2}, optimizer)
+    assert [same(i) for i in (3, 4)] == pytest.approx([2e-4, 1e-4])
+    # finished at iteration 4 (lr 1e-4), extended to 8 iterations: it goes on from 1e-4 down to 0, no jump
+    optimizer.param_groups[0]["lr"] = fresh(4)
+    extended = vsop.lr_schedule(args, 8, {"iteration": 4}, optimizer)
+    assert [extended(i) for i in range(5, 9)] == pytest.approx([0.8e-4, 0.6e-4, 0.4e-4, 0.2e-4])
+    # a checkpoint of iteration 0 (a run that diverged in its first iteration) starts the schedule afresh
+    assert vsop.lr_schedule(args, 4, {"iteration": 0}, optimizer)(1) == pytest.approx(4e-4)
 
 
 @pytest.mark.parametrize(
@@ -337,7 +372,7 @@ def rollout(env_id, **overrides):
         batch, _ = vsop.collect_rollout(
             agent, envs, next_obs, args, torch.device("cpu"), lambda step, r, length: episodes.append((step, r, length))
         )
-        values, next_values = vsop.posterior_values(agent, batch, args)
+        values, next_values = vsop.values_for_gae(batch, lambda obs: vsop.posterior_value(agent, obs, args))
     envs.close()
     return args, agent, batch, values, next_values, episodes
 
@@ -378,22 +413,40 @@ def test_advantage_samples_average_posterior_value_samples():
         rows = torch.cat([batch.obs.reshape(8, 1), batch.next_obs])
         samples = [agent.get_value(rows) for _ in range(3)]  # each one dropout mask for all states
         torch.manual_seed(7)
-        values, _ = vsop.posterior_values(agent, batch, dataclasses.replace(args, num_advantage_samples=3))
+        three = dataclasses.replace(args, num_advantage_samples=3)
+        values, _ = vsop.values_for_gae(batch, lambda obs: vsop.posterior_value(agent, obs, three))
     assert not torch.equal(samples[0], samples[1])
     assert values[:, 0] == pytest.approx(torch.stack(samples).mean(0)[:8].numpy())
 
 
-def test_evaluation_envs_freeze_observation_statistics_and_keep_raw_rewards():
-    args = make_args(env_id="Hopper-v4", eval_episodes=1)
+def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards():
+    args = make_args(env_id="Hopper-v4", eval_episodes=2)
+    train_envs = vsop.make_envs(args, 1)
+    train_envs.reset(seed=0)
+    for _ in range(20):
+        train_envs.step(np.zeros((1, 3), np.float32))
+    stats = vsop.env_statistics(train_envs, args)
+    train_envs.close()
+    count, mean = stats["obs_rms"][0].count, stats["obs_rms"][0].mean.copy()
+    agent = vsop.Agent(11, 3, args)
+    returns = vsop.evaluate(agent, args, "unused", stats, torch.device("cpu"), 0)
+    assert len(returns) == 2
+    # the statistics evaluate() was given are the ones it used, unchanged by its episodes
+    assert stats["obs_rms"][0].count == count and np.array_equal(stats["obs_rms"][0].mean, mean)
     envs = vsop.make_envs(args, 1, None, evaluation=True)
-    envs.set_attr("update_running_mean", [False])
-    count = envs.get_attr("obs_rms")[0].count
-    envs.reset(seed=0)
-    _, reward, _, _, _ = envs.step(np.zeros((1, 3), np.float32))
-    assert envs.get_attr("obs_rms")[0].count == count
     with pytest.raises(AttributeError):
         envs.get_attr("return_rms")  # no reward scaling in evaluation
     envs.close()
+
+
+def test_repeated_library_notices_are_silenced_others_are_not(capfd):
+    vsop.quiet_library_notices()
+    for env_id in ("HalfCheetah-v4", "HalfCheetah-v5"):  # v4: Gymnasium's "out of date"; both: settotalmass
+        gym.make(env_id).close()
+    err = capfd.readouterr().err
+    assert "out of date" not in err and "settotalmass" not in err
+    with pytest.warns(DeprecationWarning, match="something else"):
+        vsop.warnings.warn("something else is out of date", DeprecationWarning)
 
 
 def test_dict_observations_are_flattened_flat_boxes_are_left_alone():

@@ -1,5 +1,6 @@
 """End-to-end runs of vsop_continuous.py on real environments: logs, bad input, divergence, resume, eval."""
 
+import random
 import signal
 import subprocess
 import sys
@@ -58,7 +59,16 @@ def test_two_iterations_write_every_tag(tmp_path, env_id, num_envs, extra):
     assert run_dir.name.startswith(f"{env_id}__vsop_continuous__1__")
     logged = scalars(run_dir)
     assert LOGGED <= set(logged)
-    assert [step for step, _ in logged["charts/SPS"]] == [steps // 2, steps]
+    assert [step for step, _ in logged["charts/learning_rate"]] == [steps // 2, steps]
+    # SPS is measured from the end of the first iteration, which includes compilation
+    assert [step for step, _ in logged["charts/SPS"]] == [steps]
+    # a quiet start: one summary line, none of Gymnasium's v4 or MuJoCo's settotalmass notices
+    compiled = "on" if "--compile" in extra else "off"
+    assert result.stdout.splitlines()[0] == (
+        f"vsop_continuous.py: {env_id} for {steps:,} steps | exp_name vsop_continuous | config none | "
+        f"run folder runs/{run_dir.name} | device cpu | compile {compiled}"
+    )
+    assert "out of date" not in result.stderr and "settotalmass" not in result.stderr + result.stdout
     returns = logged["charts/episodic_return"]
     assert len(returns) == result.stdout.count("episodic_return=") > 0
     assert all(0 < step <= steps for step, _ in returns)
@@ -98,8 +108,8 @@ def test_bad_input_is_one_line_and_exit_code_2(tmp_path, flags, message):
     torch.save({"script": "ppo_continuous"}, tmp_path / "other.pt")
     result = run_script("vsop_continuous", "--env-id", "Hopper-v4", *flags, "--no-cuda", cwd=tmp_path)
     assert_clean_exit(result, 2)
-    error_lines = [line for line in result.stderr.splitlines() if "error" in line]
-    assert error_lines == [f"vsop_continuous.py: error: {message}"] or message in error_lines[0]
+    (line,) = result.stderr.splitlines()  # one line, and nothing else on stderr
+    assert line.startswith("vsop_continuous.py: error: ") and message in line
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
@@ -150,7 +160,7 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    assert proc.returncode == vsop.EXIT_STOPPED == 75, err  # stopped early, resumable: not "finished"
     (run_dir,) = run_dirs(tmp_path)
     assert "SIGTERM: stopping after this iteration" in err and f"continue with --resume runs/{run_dir.name}" in out
     stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)
@@ -161,7 +171,13 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
     envs = vsop.make_envs(args, args.num_envs)
     agent = vsop.Agent(11, 3, args)
     optimizer = vsop.make_optimizer(agent, args)
+    random.seed(123), np.random.seed(123), torch.manual_seed(123)  # states that differ from the checkpoint's
     vsop.restore_checkpoint(stopped, agent, optimizer, envs)
+    assert random.getstate() == stopped["rng"]["python"]
+    numpy_state = np.random.get_state()
+    assert numpy_state[0] == stopped["rng"]["numpy"][0] and np.array_equal(numpy_state[1], stopped["rng"]["numpy"][1])
+    assert numpy_state[2:] == stopped["rng"]["numpy"][2:]
+    assert torch.equal(torch.get_rng_state(), stopped["rng"]["torch"])
     assert all(torch.equal(agent.state_dict()[k], v) for k, v in stopped["agent"].items())
     restored_rms = envs.get_attr("obs_rms")[0]
     assert np.array_equal(restored_rms.mean, stopped["env_statistics"]["obs_rms"][0].mean)
@@ -174,7 +190,7 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
     assert_clean_exit(resumed, 0)
     assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in resumed.stdout
     assert run_dirs(tmp_path) == [run_dir]
-    steps = [step for step, _ in scalars(run_dir)["charts/SPS"]]
+    steps = [step for step, _ in scalars(run_dir)["charts/learning_rate"]]
     assert steps == list(range(256, 256 * 13, 256))  # monotonic, each iteration once, ending at total_timesteps
 
     again = run_script("vsop_continuous", "--resume", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
@@ -198,19 +214,9 @@ def test_same_seed_same_returns_and_parameters(tmp_path):
     assert scalars(run_dirs(other_seed)[0])["charts/episodic_return"] != returns_a
 
 
-def test_save_model_and_evaluate(tmp_path):
-    result = run_script(
-        "vsop_continuous",
-        "--env-id",
-        "InvertedPendulum-v4",
-        "--total-timesteps",
-        "512",
-        "--save-model",
-        "--eval-episodes",
-        "2",
-        *SHORT,
-        cwd=tmp_path,
-    )
+def test_save_model_evaluate_and_extend(tmp_path):
+    flags = ["--env-id", "InvertedPendulum-v4", "--learning-rate", "6e-4", "--save-model", "--eval-episodes", "2"]
+    result = run_script("vsop_continuous", *flags, "--total-timesteps", "512", *SHORT, cwd=tmp_path)
     assert_clean_exit(result, 0)
     (run_dir,) = run_dirs(tmp_path)
     assert (run_dir / "model.pt").is_file()
@@ -232,6 +238,18 @@ def test_save_model_and_evaluate(tmp_path):
     not_a_checkpoint = run_script("vsop_continuous", "--resume", str(run_dir / "model.pt"), "--no-cuda", cwd=tmp_path)
     assert_clean_exit(not_a_checkpoint, 2)
     assert "a saved model, not a checkpoint; evaluate it with --eval-only" in not_a_checkpoint.stderr
+
+    # the finished run extended to twice its budget
+    extended = run_script(
+        "vsop_continuous", "--resume", str(run_dir), "--total-timesteps", "1024", "--eval-episodes", "2", cwd=tmp_path
+    )
+    assert_clean_exit(extended, 0)
+    logged = scalars(run_dir)
+    # 6e-4 and 3e-4 over 2 iterations; extended to 4, the line goes on from 3e-4 to 0: no jump back up
+    assert [step for step, _ in logged["charts/learning_rate"]] == [256, 512, 768, 1024]
+    assert [lr for _, lr in logged["charts/learning_rate"]] == pytest.approx([6e-4, 3e-4, 2e-4, 1e-4])
+    # every evaluation is kept, each at the step of the policy it evaluated (the first two and --eval-only)
+    assert [step for step, _ in logged["eval/episodic_return"]] == [512] * 4 + [1024] * 2
 
 
 def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
@@ -255,6 +273,7 @@ def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
         "rl-video-episode-1.mp4",
     ]
     assert (videos / "train-0" / "rl-video-episode-0.mp4").stat().st_size > 1000
+    assert result.stderr.count("renders in software") == 1
 
 
 def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
@@ -272,7 +291,9 @@ def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
 def test_progress_bar_or_plain_lines(tmp_path):
     flags = ["--env-id", "InvertedPendulum-v4", "--total-timesteps", "512", *SHORT[:-1]]
     plain = run_script("vsop_continuous", *flags, "--no-progress", cwd=tmp_path)
+    assert "iteration 1/2, global_step=256, SPS=n/a" in plain.stdout  # the first iteration includes start-up
     assert "iteration 2/2, global_step=512, SPS=" in plain.stdout and "ETA=" in plain.stdout
     bar = run_script("vsop_continuous", *flags, "--progress", cwd=tmp_path)
     assert_clean_exit(bar, 0)
     assert "512/512" in bar.stdout and "mean_return=" in bar.stdout and "iteration 2/2" not in bar.stdout
+    assert "SPS=" in bar.stdout and "step/s" not in bar.stdout and "it/s" not in bar.stdout  # one speed, ours

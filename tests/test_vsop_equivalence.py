@@ -183,22 +183,13 @@ def optimised_iteration(agent, args, seed):
     next_obs, _ = envs.reset(seed=seed)
     optimizer = vsop.make_optimizer(agent, args)
     cpu = torch.device("cpu")
-    batch, values, advantages, _ = vsop.rollout_and_advantages(agent, envs, next_obs, args, cpu, lambda *episode: None)
-    stats = vsop.update(
-        agent,
-        optimizer,
-        batch,
-        torch.as_tensor(advantages, dtype=torch.float32),
-        torch.as_tensor(advantages + values, dtype=torch.float32),
-        args,
-        1,
-        vsop.compile_loss(args, cpu),
-    )
+    batch, _ = vsop.rollout_and_advantages(agent, envs, next_obs, args, cpu, lambda *episode: None)
+    stats = vsop.update(agent, optimizer, batch, args, 1, vsop.compile_loss(args, cpu))
     envs.close()
     return {
         "obs": batch.obs.reshape(-1, batch.obs.shape[-1]),
         "logprobs": batch.logprobs.reshape(-1),
-        "advantages": advantages,
+        "advantages": batch.advantages,
         "losses": (stats["policy_loss"].item(), stats["value_loss"].item()),
         "approx_kl": stats["approx_kl"].item(),
     }
