@@ -479,8 +479,8 @@ def compile_loss(args: Args, device: torch.device):
         return minibatch_loss
     import torch._inductor.config
 
-    # on CUDA, compiled code would draw dropout masks from a generator of its own; this keeps torch's, as
-    # on the CPU, so that a seed gives the same masks with and without --compile
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
     return torch.compile(minibatch_loss, dynamic=False)
 
@@ -1158,7 +1158,8 @@ def explained_variance(batch: Batch) -> float:
 def evaluate(
     agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device, global_step: int
 ) -> list[float]:
-    """Returns of eval_episodes deterministic episodes: the Gaussian mean, dropout off, normalisation frozen."""
+    """Returns of eval_episodes deterministic episodes: the Gaussian mean of the network in eval mode (no
+    dropout), the observation statistics of training, frozen."""
     video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
     envs = make_envs(dataclasses.replace(args, async_envs=False), 1, video_dir, evaluation=True)
     set_env_statistics(envs, {k: v for k, v in env_stats.items() if k == "obs_rms"})

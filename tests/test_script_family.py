@@ -1,0 +1,113 @@
+"""The training scripts of one family share their code: a name defined in two or more of them is the same code.
+
+Each script is parsed with ast; every top-level function, class and assignment is compared, by name, with
+the same name in the other scripts of its family, the script's own name aside (e.g. `ppo_continuous` in a
+usage line). A name may differ only if ALGORITHM_SPECIFIC says why. The rule is derived from the files, so a
+new script of a family is covered without editing this test.
+"""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from tests.harness import ROOT
+
+FAMILIES = {"continuous": sorted(ROOT.glob("*_continuous.py")), "procgen": sorted(ROOT.glob("*_procgen.py"))}
+
+# names whose code is the algorithm, and so may differ between the scripts that define them
+ALGORITHM_SPECIFIC = {
+    "Args": "the algorithm's hyperparameters and their defaults",
+    "validate_algorithm_args": "checks of the algorithm's own hyperparameters",
+    "mlp": "a plain network, or one with spectral normalisation and consistent dropout",
+    "make_optimizer": "Adam, or AdamW with the weight decay of the dropout prior",
+    "rollout_and_advantages": "acting with the mean network, or with Thompson sampling",
+    "minibatch_loss": "the loss of the algorithm",
+    "update": "the update of the algorithm (PPO: clip fractions and --target-kl)",
+    "advantage_histograms": "what the policy gradient sees of the advantages",
+}
+BANNER = "# Plumbing:"
+
+
+def definitions(path: Path) -> dict[str, str]:
+    """{name: source} of the module's top-level definitions, in order, with the script's own name replaced."""
+    return {name: code.replace(path.stem, "SCRIPT") for name, (_, code) in located_definitions(path).items()}
+
+
+def located_definitions(path: Path) -> dict[str, tuple[int, str]]:
+    """{name: (first line, source)} of the module's top-level definitions, in order."""
+    source = path.read_text()
+    tree = ast.parse(source)
+    lines = source.splitlines(keepends=True)
+    out = {}
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            name = node.name
+        elif isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            name = node.targets[0].id
+        elif isinstance(node, ast.If) and ast.unparse(node.test) == "__name__ == '__main__'":
+            name = "__main__"
+        else:
+            continue
+        start = node.decorator_list[0].lineno if getattr(node, "decorator_list", None) else node.lineno
+        out[name] = (start, "".join(lines[start - 1 : node.end_lineno]))
+    return out
+
+
+def plumbing_names(path: Path) -> list[str]:
+    """The top-level names defined after the plumbing banner, in order."""
+    source = path.read_text()
+    assert source.count(BANNER) == 1, f"{path.name}: one '{BANNER}' banner expected"
+    banner_line = source[: source.index(BANNER)].count("\n") + 1
+    return [name for name, (line, _) in located_definitions(path).items() if line > banner_line]
+
+
+def differences(scripts: list[Path]) -> list[str]:
+    """One line per shared name whose code is not the same in every script that defines it."""
+    defs = {path.name: definitions(path) for path in scripts}
+    names = sorted({name for d in defs.values() for name in d})
+    report = []
+    for name in names:
+        holders = [script for script, d in defs.items() if name in d]
+        if len(holders) < 2 or name in ALGORITHM_SPECIFIC:
+            continue
+        variants: dict[str, list[str]] = {}
+        for script in holders:
+            variants.setdefault(defs[script][name], []).append(script)
+        if len(variants) > 1:
+            report.append(f"{name} differs: " + " | ".join(", ".join(group) for group in variants.values()))
+    return report
+
+
+@pytest.mark.parametrize("family", [f for f, scripts in FAMILIES.items() if len(scripts) >= 2])
+def test_shared_names_are_identical(family):
+    problems = differences(FAMILIES[family])
+    assert not problems, "\n".join(problems)
+
+
+@pytest.mark.parametrize("family", [f for f, scripts in FAMILIES.items() if scripts])
+def test_layout_args_algorithm_main_then_plumbing(family):
+    for path in FAMILIES[family]:
+        names = list(definitions(path))
+        assert names[:2] == ["SCRIPT", "Args"], f"{path.name} starts with {names[:2]}"
+        plumbing = plumbing_names(path)
+        before = names[: names.index(plumbing[0])]
+        assert before[-1] == "main", f"{path.name}: main() should close the algorithm part, not {before[-1]}"
+        specific = [name for name in plumbing if name in ALGORITHM_SPECIFIC]
+        assert not specific, f"{path.name}: algorithm-specific {specific} under the plumbing banner"
+    # every script of a family has the same plumbing, in the same order
+    orders = {path.name: plumbing_names(path) for path in FAMILIES[family]}
+    assert len({tuple(order) for order in orders.values()}) == 1, orders
+
+
+def test_the_comparison_finds_a_changed_line(tmp_path):
+    """The rule itself: one changed line in a shared function is reported with the scripts on each side."""
+    template = ROOT / "vsop_continuous.py"
+    copy = tmp_path / "copy_continuous.py"
+    copy.write_text(template.read_text().replace("stamp += 1", "stamp += 2"))
+    renamed = tmp_path / "renamed_continuous.py"
+    renamed.write_text(template.read_text().replace("vsop_continuous", "renamed_continuous"))
+    assert differences([template, renamed]) == []  # the script's own name aside
+    assert differences([template, renamed, copy]) == [
+        "new_run_name differs: vsop_continuous.py, renamed_continuous.py | copy_continuous.py"
+    ]
