@@ -3,14 +3,18 @@
 # no Thompson sampling, no ReLU on the advantages) on the Gymnasium MuJoCo suite,
 # 10 seeds, 3M steps each, through benchmark/run.py (4 x 11 x 10 = 440 runs).
 #
-# Usage (from anywhere; runs land in ./runs of the repository root unless --cwd says otherwise):
+# Usage (from anywhere; runs land in grids/ablation/runs of the repository root unless --cwd says
+# otherwise; relative paths among the arguments are taken from the repository root):
 #   bash benchmark/ablation.sh                          # local pool, one run per core
 #   bash benchmark/ablation.sh --workers 8 --dry-run    # look first
 #   bash benchmark/ablation.sh --ray-address auto       # on a Ray cluster
 #   bash benchmark/ablation.sh --workers 4 -- --cuda    # after `--`: flags for every run
 #   ENV_IDS="Hopper-v4 Walker2d-v4" SEEDS="1 2 3" bash benchmark/ablation.sh
 # then:
-#   python benchmark/report.py runs --out report/ablation --compare vsop vsop_no_relu
+#   python benchmark/report.py grids/ablation/runs --out grids/ablation/report --compare vsop vsop_no_relu
+#
+# Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command
+# started again continues them and skips the finished ones.
 #
 # Arguments before `--` go to run.py, those after it to every training run
 # (after this preset's --total-timesteps and --no-cuda, so they can override them).
@@ -42,6 +46,7 @@ done
 
 # shellcheck disable=SC2086  # ENV_IDS and SEEDS are word lists on purpose
 exec $PYTHON benchmark/run.py \
+    --cwd grids/ablation \
     --scripts vsop_continuous.py \
     --configs configs/mujoco/vsop.toml configs/mujoco/vsop_no_spectral.toml \
               configs/mujoco/vsop_no_thompson.toml configs/mujoco/vsop_no_relu.toml \

@@ -21,6 +21,9 @@ RETURN_TAG = "charts/episodic_return"
 SPS_TAG = "charts/SPS"
 # run.py's bookkeeping inside a runs/ folder.
 LEDGER_NAME = "benchmark_ledger.jsonl"
+CHECKPOINT_NAME = "checkpoint.pt"
+# The training scripts' exit code for "stopped early by a signal, checkpoint written, resumable".
+RESUMABLE_EXIT = 75
 LOG_DIR_NAME = "benchmark_logs"
 # Flags the grid tools set themselves; a user passing them as extra arguments is a mistake.
 GRID_FLAGS = ("--env-id", "--seed", "--exp-name", "--config")
@@ -30,11 +33,33 @@ class UsageError(Exception):
     """Bad input from the user: reported as one line on stderr with exit code 2."""
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The description as written (the module docstring), and each option's default after its help.
+
+    Defaults that say nothing (None, an off switch, a required option) are left out.
+    """
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if (
+            "%(default)" in text
+            or action.required
+            or default is None
+            or default is False
+            or default == argparse.SUPPRESS
+            or not (action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE))
+        ):
+            return text
+        shown = " ".join(map(str, default)) if isinstance(default, list | tuple) else "%(default)s"
+        return f"{text} (default: {shown})" if text else f"(default: {shown})"
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with the module docstring as help, and errors as one line with exit code 2."""
+    """argparse with the module docstring as help, defaults shown, and errors as one line with exit code 2."""
 
     def __init__(self, *args, **kwargs):
-        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
 
     def error(self, message):
@@ -175,18 +200,111 @@ def find_run_folder(runs_dir: Path, env_id: str, exp_name: str, seed: int, not_b
     return best[1] if best else None
 
 
-def read_ledger(path: Path) -> dict[str, dict]:
-    """run.py's ledger: the last record of each run key. Unreadable lines (an interrupted write) are ignored."""
-    last: dict[str, dict] = {}
+def _is_flag(token: str) -> bool:
+    if not token.startswith("-") or token == "-":
+        return False
+    try:
+        float(token)  # -1, -3e-4, -inf: a value
+    except ValueError:
+        return True
+    return False
+
+
+def normalise_args(tokens: list[str] | tuple[str, ...]) -> list[list]:
+    """Extra arguments as `[[flag, [values...]], ...]`, sorted by flag, so that spellings of one command agree.
+
+    `--x=1` and `--x 1` give the same pair, and so do flags given in another
+    order; a flag given twice keeps both occurrences in their order (the
+    last one is the one that counts for argparse and tyro).
+    """
+    pairs: list[list] = []
+    for token in tokens:
+        if _is_flag(token):
+            flag, eq, value = token.partition("=") if token.startswith("--") else (token, "", "")
+            pairs.append([flag, [value] if eq else []])
+        elif pairs:
+            pairs[-1][1].append(token)
+        else:
+            pairs.append(["", [token]])  # a positional argument before any flag
+    return sorted(pairs, key=lambda pair: pair[0])
+
+
+def config_identity(path: Path | None) -> str | None:
+    """What a config says, not how it is written: a hash of its parsed TOML (of its bytes if it does not parse)."""
+    if path is None:
+        return None
+    import hashlib
+    import tomllib
+
+    data = Path(path).read_bytes()
+    try:
+        canonical = json.dumps(tomllib.loads(data.decode()), sort_keys=True, default=str).encode()
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+        canonical = b"unparsed:" + data
+    return hashlib.sha256(canonical).hexdigest()[:16]
+
+
+def run_key(script_name: str, exp_name: str, config_id: str | None, env_id: str, seed: int, extra) -> str:
+    """What defines a run, for the ledger: no paths, no interpreter, the extra arguments normalised."""
+    return json.dumps(
+        {
+            "script": script_name,
+            "exp_name": exp_name,
+            "config": config_id,
+            "env_id": env_id,
+            "seed": seed,
+            "args": normalise_args(list(extra)),
+        },
+        sort_keys=True,
+    )
+
+
+def _legacy_key(key: str) -> str:
+    """Older ledgers keyed runs by `[script path, config path, env id, seed, raw extra tokens]`; translate them."""
+    try:
+        script, config, env_id, seed, extra = json.loads(key)
+        config_id = config_identity(Path(config)) if config else None
+        exp_name = Path(config or script).stem
+        return run_key(Path(script).name, exp_name, config_id, env_id, int(seed), [str(a) for a in extra])
+    except (OSError, ValueError, TypeError):
+        return key  # its config is gone: it matches no run of a grid any more
+
+
+def ledger_records(path: Path) -> list[dict]:
+    """Every readable record of a ledger, in the order written; unreadable lines (an interrupted write) are left out.
+
+    Records of older ledgers get a `status` from their exit code and a key of today's form.
+    """
+    records = []
     if not path.exists():
-        return last
-    for line in path.read_text().splitlines():
+        return records
+    for line in path.read_text(errors="replace").splitlines():
         try:
             record = json.loads(line)
-            last[record["key"]] = record
+            key = record["key"]
         except (json.JSONDecodeError, KeyError, TypeError):
             continue
-    return last
+        if not isinstance(record, dict) or not isinstance(key, str):
+            continue
+        if "status" not in record:
+            record["status"] = "finished" if record.get("returncode") == 0 else "failed"
+        if key.startswith("["):
+            record["key"] = _legacy_key(key)
+        records.append(record)
+    return records
+
+
+def read_ledger(path: Path) -> dict[str, dict]:
+    """run.py's ledger: the last record of each run key."""
+    return {record["key"]: record for record in ledger_records(path)}
+
+
+def record_run_dir(record: dict, ledger_dir: Path) -> Path | None:
+    """A record's run folder: its name, relative to the ledger's folder (older ledgers hold absolute paths)."""
+    run_dir = record.get("run_dir")
+    if not run_dir or not isinstance(run_dir, str):
+        return None
+    return ledger_dir / run_dir
 
 
 def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[int, float, float]]]:

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
+import shutil
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -14,25 +18,63 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 RUN = ROOT / "benchmark" / "run.py"
 
-# A stand-in training script honouring the scripts' contract: it makes its run folder,
-# prints a line, and fails (exit 3) when its config says so. No torch, so it starts fast.
+# A stand-in training script honouring the scripts' contract, without torch so that it starts fast:
+# it makes its run folder and names it on stdout, runs `--total-timesteps / 100` iterations of
+# `sleep` seconds each (its config's keys), appending each iteration's global step to steps.txt;
+# on SIGINT/SIGTERM it finishes the iteration, writes checkpoint.pt and exits 75, and a second
+# signal stops it at once (130); `--resume RUN_DIR` continues from the checkpoint. Config keys
+# make it fail (exit 3), stop itself at an iteration, ignore SIGTERM, not name its run folder, or
+# make no run folder at all.
 STANDIN = textwrap.dedent(
     """
-    import argparse, os, sys, time, tomllib
+    import argparse, json, os, signal, sys, time, tomllib
     p = argparse.ArgumentParser()
-    for flag in ("--env-id", "--exp-name", "--config"):
+    for flag in ("--env-id", "--exp-name", "--config", "--resume"):
         p.add_argument(flag)
     p.add_argument("--seed", type=int)
     p.add_argument("--total-timesteps", type=int, default=1000)
+    p.add_argument("--num-envs", type=int, default=1)
+    p.add_argument("--async-envs", action="store_true")
     a = p.parse_args()
     cfg = tomllib.load(open(a.config, "rb")) if a.config else {}
-    os.makedirs(f"runs/{a.env_id}__{a.exp_name}__{a.seed}__{int(time.time())}")
-    print(f"threads={os.environ.get('OMP_NUM_THREADS')} steps={a.total_timesteps}")
+    print(f"threads={os.environ.get('OMP_NUM_THREADS')} steps={a.total_timesteps} gl={os.environ.get('MUJOCO_GL')}")
+    if a.resume:
+        run_dir = a.resume.rstrip("/")
+        iteration = json.load(open(os.path.join(run_dir, "checkpoint.pt")))["iteration"]
+    else:
+        stamp = int(time.time())
+        while os.path.exists(f"runs/{a.env_id}__{a.exp_name}__{a.seed}__{stamp}"):
+            stamp += 1
+        run_dir, iteration = f"runs/{a.env_id}__{a.exp_name}__{a.seed}__{stamp}", 0
+        if not cfg.get("no_folder"):
+            os.makedirs(run_dir)
+    if not cfg.get("quiet"):
+        print(f"train.py: {a.env_id} for {a.total_timesteps} steps | exp_name {a.exp_name} | run folder {run_dir}")
+    if a.resume:
+        print(f"resuming {run_dir} at global_step={iteration * 100}")
     if cfg.get("fail"):
         print("error: this config always fails", file=sys.stderr)
         sys.exit(3)
-    time.sleep(cfg.get("sleep", 0.3))
-    print(f"global_step={a.total_timesteps}, episodic_return=1.0")
+    stop = []
+    def handle(signum, frame):
+        if stop:
+            sys.exit(130)
+        stop.append(signum)
+    signal.signal(signal.SIGINT, handle)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN if cfg.get("ignore_term") else handle)
+    for iteration in range(iteration + 1, a.total_timesteps // 100 + 1):
+        time.sleep(cfg.get("sleep", 0.05))
+        if not cfg.get("no_folder"):
+            with open(os.path.join(run_dir, "steps.txt"), "a") as f:
+                f.write(f"{iteration * 100}\\n")
+        print(f"global_step={iteration * 100}, episodic_return=1.0", flush=True)
+        if iteration == cfg.get("stop_at"):
+            os.kill(os.getpid(), signal.SIGTERM)
+        if stop and iteration < a.total_timesteps // 100:
+            with open(os.path.join(run_dir, "checkpoint.pt"), "w") as f:
+                json.dump({"iteration": iteration}, f)
+            print(f"stopped at global_step={iteration * 100}")
+            sys.exit(75)
     """
 )
 
@@ -41,27 +83,49 @@ def run_tool(*args: str, cwd: Path, timeout: float = 120) -> subprocess.Complete
     return subprocess.run([sys.executable, str(RUN), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
 
 
+def start_tool(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, str(RUN), *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+    )
+
+
 def ledger(cwd: Path) -> list[dict]:
     path = cwd / "runs" / "benchmark_ledger.jsonl"
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def ends(cwd: Path) -> list[dict]:
+    """The ledger's records of ended attempts (not those that a run's folder became known)."""
+    return [r for r in ledger(cwd) if r["status"] != "started"]
 
 
 def run_folders(cwd: Path) -> list[str]:
     return sorted(p.name for p in (cwd / "runs").iterdir() if p.is_dir() and "__" in p.name)
 
 
+def steps_of(cwd: Path, folder: str) -> list[int]:
+    return [int(x) for x in (cwd / "runs" / folder / "steps.txt").read_text().split()]
+
+
+def wait_for(condition, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
 @pytest.fixture
 def grid_dir(tmp_path: Path) -> Path:
     (tmp_path / "train.py").write_text(STANDIN)
-    (tmp_path / "fast.toml").write_text("sleep = 0.2\n")
-    (tmp_path / "slow.toml").write_text("sleep = 0.5\n")
+    (tmp_path / "fast.toml").write_text("sleep = 0.05\n")
+    (tmp_path / "slow.toml").write_text("sleep = 0.15\n")
     (tmp_path / "broken.toml").write_text("fail = true\n")
     return tmp_path
 
 
-def grid(*configs: str, seeds: tuple[str, ...] = ("1", "2")) -> list[str]:
+def grid(*configs: str, seeds: tuple[str, ...] = ("1", "2"), script: str = "train.py") -> list[str]:
     """The stand-in script on one env for each config and seed, 2 workers."""
-    return ["--scripts", "train.py", "--configs", *configs, "--env-ids", "Toy-v0", "--seeds", *seeds, "--workers", "2"]
+    return ["--scripts", script, "--configs", *configs, "--env-ids", "Toy-v0", "--seeds", *seeds, "--workers", "2"]
 
 
 GRID = grid("fast.toml", "slow.toml")
@@ -70,7 +134,7 @@ GRID = grid("fast.toml", "slow.toml")
 def test_grid_runs_once_then_skips(grid_dir: Path):
     first = run_tool(*GRID, "--", "--total-timesteps", "300", cwd=grid_dir)
     assert first.returncode == 0, first.stderr
-    assert "[4/4]" in first.stdout and "finished 4, running 0, failed 0, total 4" in first.stdout
+    assert "[4/4]" in first.stdout and "finished 4, running 0, failed 0, stopped 0, total 4" in first.stdout
     assert "ETA" in first.stdout
     # exp names are the config stems, one folder per run, in the cwd's runs/.
     folders = run_folders(grid_dir)
@@ -80,25 +144,28 @@ def test_grid_runs_once_then_skips(grid_dir: Path):
         "Toy-v0__slow__1",
         "Toy-v0__slow__2",
     ]
-    records = ledger(grid_dir)
-    assert len(records) == 4 and all(r["returncode"] == 0 for r in records)
-    assert {Path(r["run_dir"]).name for r in records} == set(folders)
+    records = ends(grid_dir)
+    assert len(records) == 4 and all(r["returncode"] == 0 and r["status"] == "finished" for r in records)
+    # Run folders are recorded by name, relative to the ledger's folder.
+    assert {r["run_dir"] for r in records} == set(folders)
     for r in records:
         assert "--total-timesteps 300" in r["command"] and f"--exp-name {r['exp_name']}" in r["command"]
         # The child got one thread and the extra arguments; its output is in its log.
         assert "threads=1 steps=300" in Path(r["log"]).read_text()
+        assert steps_of(grid_dir, r["run_dir"]) == [100, 200, 300]
 
-    second = run_tool(*GRID, "--", "--total-timesteps", "300", cwd=grid_dir)
+    # The same grid spelled differently (`--flag=value`) is the same grid.
+    second = run_tool(*GRID, "--", "--total-timesteps=300", cwd=grid_dir)
     assert second.returncode == 0, second.stderr
     assert "nothing to run: all 4 runs already finished" in second.stdout
-    assert run_folders(grid_dir) == folders and len(ledger(grid_dir)) == 4
+    assert run_folders(grid_dir) == folders and len(ends(grid_dir)) == 4
 
     # Other extra arguments make other runs: nothing is skipped.
     third = run_tool(*GRID, "--dry-run", "--", "--total-timesteps", "400", cwd=grid_dir)
     assert third.returncode == 0 and "4 runs in the grid, 0 already finished, 4 to run" in third.stdout
     # A run whose folder was deleted is no longer finished.
     for p in (grid_dir / "runs").glob("Toy-v0__slow__2__*"):
-        p.rmdir()
+        shutil.rmtree(p)
     fourth = run_tool(*GRID, "--", "--total-timesteps", "300", cwd=grid_dir)
     assert (
         fourth.returncode == 0
@@ -107,30 +174,146 @@ def test_grid_runs_once_then_skips(grid_dir: Path):
     )
 
 
+def test_moved_grid_is_the_same_grid(grid_dir: Path, tmp_path_factory):
+    first = run_tool(*grid("fast.toml", seeds=("1",)), "--", "--total-timesteps", "200", cwd=grid_dir)
+    assert first.returncode == 0, first.stderr
+    # The checkout and the grid's folder move elsewhere; a comment in the config changes nothing.
+    moved = tmp_path_factory.mktemp("moved") / "grid"
+    shutil.copytree(grid_dir, moved)
+    (moved / "fast.toml").write_text("# per iteration\nsleep = 0.05\n")
+    again = run_tool(*grid("fast.toml", seeds=("1",)), "--", "--total-timesteps", "200", cwd=moved)
+    assert again.returncode == 0 and "nothing to run: all 1 runs already finished" in again.stdout, again.stdout
+    # What the config says is part of the run: another value is another run.
+    (moved / "fast.toml").write_text("sleep = 0.06\n")
+    third = run_tool(*grid("fast.toml", seeds=("1",)), "--dry-run", "--", "--total-timesteps", "200", cwd=moved)
+    assert "1 runs in the grid, 0 already finished, 1 to run" in third.stdout
+
+
+def test_old_ledger_is_read(grid_dir: Path):
+    first = run_tool(*grid("fast.toml", seeds=("1",)), "--", "--total-timesteps", "200", cwd=grid_dir)
+    assert first.returncode == 0, first.stderr
+    (record,) = ends(grid_dir)
+    # The same run as an older run.py recorded it: absolute paths and raw tokens in its key, no status,
+    # an absolute run folder; plus lines that are not records at all.
+    key = [str(grid_dir / "train.py"), str(grid_dir / "fast.toml"), "Toy-v0", 1, ["--total-timesteps", "200"]]
+    old = {
+        "key": json.dumps(key),
+        "returncode": 0,
+        "run_dir": str(grid_dir / "runs" / record["run_dir"]),
+        "command": record["command"],
+        "log": record["log"],
+    }
+    lines = [json.dumps(old), "{not json", json.dumps([1, 2]), json.dumps({"key": 3}), ""]
+    (grid_dir / "runs" / "benchmark_ledger.jsonl").write_text("\n".join(lines))
+    again = run_tool(*grid("fast.toml", seeds=("1",)), "--", "--total-timesteps", "200", cwd=grid_dir)
+    assert again.returncode == 0, again.stderr
+    assert "nothing to run: all 1 runs already finished" in again.stdout
+
+
 def test_failed_runs_reported_others_finish(grid_dir: Path):
     broken_grid = grid("broken.toml", "fast.toml")
     result = run_tool(*broken_grid, cwd=grid_dir)
     assert result.returncode == 1
     assert "2 of 4 runs failed" in result.stderr
-    records = {(r["exp_name"], r["seed"]): r for r in ledger(grid_dir)}
-    assert {k: r["returncode"] for k, r in records.items()} == {
-        ("broken", 1): 3,
-        ("broken", 2): 3,
-        ("fast", 1): 0,
-        ("fast", 2): 0,
+    records = {(r["exp_name"], r["seed"]): r for r in ends(grid_dir)}
+    assert {k: (r["returncode"], r["status"]) for k, r in records.items()} == {
+        ("broken", 1): (3, "failed"),
+        ("broken", 2): (3, "failed"),
+        ("fast", 1): (0, "finished"),
+        ("fast", 2): (0, "finished"),
     }
     for seed in (1, 2):
         r = records[("broken", seed)]
         assert f"FAILED (exit 3): {r['command']}" in result.stderr
         assert f"log: {r['log']}" in result.stderr
         assert "error: this config always fails" in Path(r["log"]).read_text()
-    assert "finished 2, running 0, failed 2, total 4" in result.stdout
+    assert "finished 2, running 0, failed 2, stopped 0, total 4" in result.stdout
 
     # Only the failed runs are tried again.
     again = run_tool(*broken_grid, cwd=grid_dir)
     assert again.returncode == 1
     assert "skipping 2 of 4 runs that already finished" in again.stdout
     assert "[2/2]" in again.stdout and "fast seed" not in again.stdout
+
+
+def test_unknown_run_folder_is_not_finished(grid_dir: Path):
+    # One script names no run folder but makes one (found by its name and time); one makes none and exits 0.
+    (grid_dir / "quiet.toml").write_text("quiet = true\n")
+    (grid_dir / "nofolder.toml").write_text("no_folder = true\nquiet = true\n")
+    result = run_tool(*grid("quiet.toml", "nofolder.toml", seeds=("1",)), cwd=grid_dir)
+    assert result.returncode == 1, result.stderr
+    records = {r["exp_name"]: r for r in ends(grid_dir)}
+    assert records["quiet"]["status"] == "finished" and records["quiet"]["run_dir"].startswith("Toy-v0__quiet__1__")
+    assert records["nofolder"]["status"] == "failed" and records["nofolder"]["run_dir"] is None
+    assert "exit 0, but its run folder is unknown" in result.stderr
+    again = run_tool(*grid("quiet.toml", "nofolder.toml", seeds=("1",)), "--dry-run", cwd=grid_dir)
+    assert "2 runs in the grid, 1 already finished, 1 to run" in again.stdout
+
+
+def test_stopped_grid_continues_each_run_once(grid_dir: Path):
+    # 4 runs of 10 iterations, 2 at a time; run.py is stopped while the first two run.
+    (grid_dir / "steady.toml").write_text("sleep = 0.1\n")
+    args = [*grid("steady.toml", seeds=("1", "2", "3", "4")), "--", "--total-timesteps", "1000"]
+    proc = start_tool(*args, cwd=grid_dir)
+    # The folders are known (and recorded) while the runs run.
+    wait_for(lambda: len([r for r in ledger(grid_dir) if r["status"] == "started"]) == 2)
+    wait_for(lambda: sum(len(list(p.glob("steps.txt"))) for p in (grid_dir / "runs").glob("Toy-v0__*")) == 2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "SIGINT: asking the runs to save a checkpoint and stop" in err
+    assert "stopped: 2 runs stopped early (2 resumable from a checkpoint), 2 not started" in err
+    records = ends(grid_dir)
+    assert [(r["status"], r["returncode"], r["resumable"]) for r in records] == [("interrupted", 75, True)] * 2
+    first_two = {r["run_dir"] for r in records}
+    assert all(1 <= len(steps_of(grid_dir, d)) < 10 for d in first_two)
+    assert {r["run_dir"] for r in ledger(grid_dir) if r["status"] == "started"} == first_two
+
+    again = run_tool(*args, cwd=grid_dir)
+    assert again.returncode == 0, again.stderr
+    assert "continuing 2 runs that were stopped early from their checkpoints" in again.stdout
+    # Every run once, at its full budget, each step once.
+    folders = run_folders(grid_dir)
+    assert [f.rsplit("__", 1)[0] for f in folders] == [f"Toy-v0__steady__{s}" for s in (1, 2, 3, 4)]
+    assert first_two <= set(folders)
+    for folder in folders:
+        assert steps_of(grid_dir, folder) == list(range(100, 1001, 100))
+    resumed = [r for r in ends(grid_dir)[2:] if r["run_dir"] in first_two]
+    assert len(resumed) == 2 and all(r["command"].endswith(f"--resume runs/{r['run_dir']}") for r in resumed)
+    assert all("resuming runs/" in Path(r["log"]).read_text() for r in resumed)
+    assert "nothing to run" in run_tool(*args, cwd=grid_dir).stdout
+
+
+def test_run_stopped_from_outside_is_resumed(grid_dir: Path):
+    # The run gets a SIGTERM that run.py did not send (a cluster's pre-emption): exit 75, run.py exits 75.
+    (grid_dir / "preempted.toml").write_text("stop_at = 3\n")
+    args = [*grid("preempted.toml", seeds=("1",)), "--", "--total-timesteps", "600"]
+    first = run_tool(*args, cwd=grid_dir)
+    assert first.returncode == 75, first.stderr
+    assert "stopped early (exit 75; resumable) Toy-v0 preempted seed=1" in first.stdout
+    assert "start the same command again to continue" in first.stderr
+    (folder,) = run_folders(grid_dir)
+    assert steps_of(grid_dir, folder) == [100, 200, 300]
+    # Resumed, it stops itself again at iteration 3, which it has passed: it runs to the end.
+    again = run_tool(*args, cwd=grid_dir)
+    assert again.returncode == 0, again.stderr
+    assert run_folders(grid_dir) == [folder] and steps_of(grid_dir, folder) == [100, 200, 300, 400, 500, 600]
+
+
+def test_run_that_ignores_the_stop_is_killed_and_restarted(grid_dir: Path):
+    (grid_dir / "stubborn.toml").write_text("sleep = 0.1\nignore_term = true\n")
+    args = [*grid("stubborn.toml", seeds=("1",)), "--stop-timeout", "1", "--", "--total-timesteps", "3000"]
+    proc = start_tool(*args, cwd=grid_dir)
+    wait_for(lambda: any((grid_dir / "runs").glob("Toy-v0__*/steps.txt")))
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and time.monotonic() - t0 < 10, err
+    (record,) = ends(grid_dir)
+    assert (record["status"], record["returncode"], record["resumable"]) == ("interrupted", -signal.SIGKILL, False)
+    # No checkpoint: the next start begins afresh (and the report leaves the old folder out, see its tests).
+    dry = run_tool("--dry-run", *args, cwd=grid_dir)
+    assert "1 to run (0 of them continued from a checkpoint)" in dry.stdout and "--resume" not in dry.stdout
 
 
 def test_bad_input_is_one_line_and_exit_2(grid_dir: Path):
@@ -147,7 +330,10 @@ def test_bad_input_is_one_line_and_exit_2(grid_dir: Path):
         ("--scripts", "train.py"): "error: the following arguments are required: --env-ids",
         ("--scripts", "train.py", "--env-ids"): "error: argument --env-ids: expected at least one argument",
         ("--scripts", "train.py", "--env-ids", "Toy-v0", "--", "--seed", "3"): "error: --seed is set by the tool",
+        ("--scripts", "train.py", "--env-ids", "Toy-v0", "--", "--resume=x"): "error: --resume is set by the tool",
         ("--scripts", "train.py", "--env-ids", "Toy-v0", "--workers", "0"): "error: --workers must be at least 1",
+        ("--scripts", "train.py", "--env-ids", "Toy-v0", "--stop-timeout", "0"): "error: --stop-timeout must be",
+        ("--scripts", "train.py", "--env-ids", "Toy-v0", "--cwd", "train.py"): "error: --cwd is not a directory",
     }
     for args, message in cases.items():
         result = run_tool(*args, cwd=grid_dir)
@@ -155,6 +341,19 @@ def test_bad_input_is_one_line_and_exit_2(grid_dir: Path):
         assert result.stderr.startswith(message) and result.stderr.count("\n") == 1, result.stderr
         assert "Traceback" not in result.stderr
     assert not (grid_dir / "runs").exists()
+
+
+def test_help_shows_defaults(grid_dir: Path):
+    result = run_tool("--help", cwd=grid_dir)
+    assert result.returncode == 0
+    flat = " ".join(result.stdout.split())
+    assert "--threads THREADS BLAS/OpenMP threads per run; 0: library default (default: 1)" in flat
+    assert (
+        "(default: 120.0)" in flat and "(default: none)" in flat and "GPUs Ray reserves per run (default: 0.0)" in flat
+    )
+    assert "--seeds SEEDS [SEEDS ...] seeds of each run (default: 1)" in flat
+    assert "start nothing (default" not in flat  # an off switch's default says nothing
+    assert "    PYTHON SCRIPT --env-id ENV" in result.stdout  # the docstring as written
 
 
 def test_dry_run_starts_nothing(grid_dir: Path):
@@ -169,6 +368,8 @@ def test_dry_run_starts_nothing(grid_dir: Path):
         "2",
         "3",
         "--dry-run",
+        "--cwd",
+        "grids/new",
         "--",
         "--total-timesteps",
         "5",
@@ -179,103 +380,66 @@ def test_dry_run_starts_nothing(grid_dir: Path):
     assert len(commands) == 6
     # No config: the script's stem is the exp name.
     assert all("--exp-name train --total-timesteps 5)" in c and "OMP_NUM_THREADS=1" in c for c in commands)
-    assert not (grid_dir / "runs").exists()
+    assert all(c.startswith(f"(cd {grid_dir / 'grids' / 'new'} && ") for c in commands)
+    assert not (grid_dir / "runs").exists() and not (grid_dir / "grids").exists()
+
+
+def test_grid_folder_is_made(grid_dir: Path):
+    result = run_tool(
+        *grid("fast.toml", seeds=("1",)), "--cwd", "grids/a", "--", "--total-timesteps", "100", cwd=grid_dir
+    )
+    assert result.returncode == 0, result.stderr
+    assert len(run_folders(grid_dir / "grids" / "a")) == 1 and not (grid_dir / "runs").exists()
+
+
+def test_cpus_per_run():
+    from benchmark.run import Run
+
+    def cpus(extra=(), config=(), threads=1):
+        return Run(Path("t.py"), None, "Toy-v0", 1, tuple(extra), None, tuple(config)).cpus(threads)
+
+    assert cpus() == 1 and cpus(threads=4) == 4 and cpus(threads=0) == 1
+    assert cpus(["--num-envs", "8"]) == 1  # sync envs step in the run's own process
+    assert cpus(["--num-envs", "8", "--async-envs"]) == 9 and cpus(["--async-envs", "--num-envs=4"], threads=2) == 6
+    assert cpus(["--async-envs"], config=[("num_envs", 4)]) == 5
+    assert cpus(config=[("num_envs", 4), ("async_envs", True)]) == 5
+    assert cpus(["--no-async-envs"], config=[("num_envs", 4), ("async_envs", True)]) == 1
 
 
 def test_ray_local(grid_dir: Path):
-    pytest.importorskip("ray", reason="the Ray path needs the 'ray' extra")
-    ray_grid = grid("fast.toml", "broken.toml", seeds=("1",))
-    result = run_tool(*ray_grid, "--ray-address", "local", "--", "--total-timesteps", "200", cwd=grid_dir, timeout=180)
-    assert result.returncode == 1, result.stderr
-    assert "on Ray (local)" in result.stdout
-    records = {r["exp_name"]: r for r in ledger(grid_dir)}
-    assert records["fast"]["returncode"] == 0 and records["broken"]["returncode"] == 3
-    assert "threads=1 steps=200" in Path(records["fast"]["log"]).read_text()
-    assert Path(records["fast"]["run_dir"]).is_dir()
-    assert f"log: {records['broken']['log']}" in result.stderr
-
-
-def test_real_vsop_runs_and_report(tmp_path: Path):
-    script = ROOT / "vsop_continuous.py"
-    configs = [ROOT / "configs" / "mujoco" / f"{n}.toml" for n in ("vsop", "vsop_no_relu")]
-    pytest.importorskip("rliable", reason="the report half needs the 'benchmark' extra")
-    short = [
-        "--total-timesteps",
-        "256",
-        "--num-steps",
-        "128",
-        "--num-minibatches",
-        "2",
-        "--update-epochs",
-        "1",
-        "--no-cuda",
-    ]
-    grid = [
-        "--scripts",
-        str(script),
-        "--configs",
-        *map(str, configs),
-        "--env-ids",
-        "InvertedPendulum-v4",
-        "--seeds",
-        "1",
-        "--workers",
-        "2",
-    ]
-    result = run_tool(*grid, "--", *short, cwd=tmp_path, timeout=300)
-    assert result.returncode == 0, result.stderr + result.stdout
-    records = {r["exp_name"]: r for r in ledger(tmp_path)}
-    assert set(records) == {"vsop", "vsop_no_relu"}
-    for r in records.values():
-        assert r["returncode"] == 0
-        assert "episodic_return=" in Path(r["log"]).read_text()
-        assert any(p.name.startswith("events.out.tfevents.") for p in Path(r["run_dir"]).iterdir())
-
-    sys.path.insert(0, str(ROOT))
-    from benchmark import report
-
-    out = tmp_path / "report"
-    assert (
-        report.main(
-            [
-                str(tmp_path / "runs"),
-                "--out",
-                str(out),
-                "--reps",
-                "200",
-                "--poi-reps",
-                "50",
-                "--compare",
-                "vsop",
-                "vsop_no_relu",
-            ]
-        )
-        == 0
-    )
-    rows = (out / "final_scores.csv").read_text().splitlines()
-    assert rows[0].startswith("env_id,exp_name") and len(rows) == 3
-    assert {row.split(",")[1] for row in rows[1:]} == {"vsop", "vsop_no_relu"}
-    assert (out / "curves_InvertedPendulum-v4.png").stat().st_size > 1000
+    (grid_dir / "steady.toml").write_text("sleep = 0.5\n")
+    ray_grid = grid("fast.toml", "broken.toml", "steady.toml", seeds=("1",))
+    env = {**os.environ, "MUJOCO_GL": "osmesa"}
+    args = [*ray_grid, "--ray-address", "local", "--", "--total-timesteps", "2000"]
+    proc = start_tool(*args, cwd=grid_dir, env=env)
+    wait_for(lambda: any((grid_dir / "runs").glob("Toy-v0__steady__*/steps.txt")), timeout=90)
+    wait_for(lambda: len(ends(grid_dir)) == 2, timeout=60)  # fast and broken are done, steady runs on
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err
+    assert "on Ray (local)" in out
+    records = {r["exp_name"]: r for r in ends(grid_dir)}
+    assert records["fast"]["status"] == "finished" and records["broken"]["returncode"] == 3
+    # The thread cap and MUJOCO_GL came through Ray's runtime environment.
+    assert "threads=1 steps=2000 gl=osmesa" in Path(records["fast"]["log"]).read_text()
+    assert (grid_dir / "runs" / records["fast"]["run_dir"]).is_dir()
+    steady = records["steady"]
+    assert (steady["status"], steady["returncode"], steady["resumable"]) == ("interrupted", 75, True)
+    assert len(steps_of(grid_dir, steady["run_dir"])) < 20
 
 
 def test_ablation_preset_grid(tmp_path: Path):
-    configs = [
-        ROOT / "configs" / "mujoco" / f"{n}.toml"
-        for n in ("vsop", "vsop_no_spectral", "vsop_no_thompson", "vsop_no_relu")
-    ]
-    if not (ROOT / "vsop_continuous.py").exists() or not all(c.exists() for c in configs):
-        pytest.skip("vsop_continuous.py and its configs are not in the repository yet")
     env = {**os.environ, "PYTHON": sys.executable}
-    result = subprocess.run(
-        ["bash", str(ROOT / "benchmark" / "ablation.sh"), "--dry-run", "--cwd", str(tmp_path), "--", "--num-envs", "2"],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=60,
-    )
-    assert result.returncode == 0, result.stderr
-    commands = [line for line in result.stdout.splitlines() if line.startswith("(cd ")]
-    assert len(commands) == 4 * 11 * 10 and "440 runs in the grid" in result.stdout
+
+    def dry(*args: str) -> list[str]:
+        cmd = ["bash", str(ROOT / "benchmark" / "ablation.sh"), "--dry-run", *args]
+        result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        assert "440 runs in the grid" in result.stdout
+        return [line for line in result.stdout.splitlines() if line.startswith("(cd ")]
+
+    commands = dry("--cwd", str(tmp_path), "--", "--num-envs", "2")
+    assert len(commands) == 4 * 11 * 10
     assert {c.split("--exp-name ")[1].split()[0] for c in commands} == {
         "vsop",
         "vsop_no_spectral",
@@ -285,3 +449,57 @@ def test_ablation_preset_grid(tmp_path: Path):
     assert len({c.split("--env-id ")[1].split()[0] for c in commands}) == 11
     # The preset's budget comes first, so flags after `--` are appended and can override it.
     assert all(c.endswith("--total-timesteps 3000000 --no-cuda --num-envs 2)") for c in commands)
+    assert all(c.startswith(f"(cd {tmp_path} && ") for c in commands)
+    # Without --cwd the grid gets a folder of its own, not the repository's runs/.
+    assert dry()[0].startswith(f"(cd {ROOT / 'grids' / 'ablation'} && ")
+
+
+def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
+    """vsop_continuous.py itself: a grid stopped halfway and started again ends with every run at its full budget."""
+    from benchmark import common, report
+
+    total, batch = 10240, 256
+    configs = [str(ROOT / "configs" / "mujoco" / f"{n}.toml") for n in ("vsop", "vsop_no_relu")]
+    args = ["--scripts", str(ROOT / "vsop_continuous.py"), "--configs", *configs, "--env-ids", "InvertedPendulum-v4"]
+    args += ["--seeds", "1", "--workers", "2", "--", "--total-timesteps", str(total), "--num-steps", str(batch)]
+    args += ["--num-minibatches", "4", "--update-epochs", "1", "--no-cuda", "--no-compile", "--no-progress"]
+    args += ["--checkpoint-every", "1"]
+    proc = start_tool(*args, cwd=tmp_path)
+
+    def both_training() -> bool:
+        logs = list((tmp_path / "runs" / "benchmark_logs").glob("*.log"))
+        return len(logs) == 2 and all("iteration 3/" in log.read_text() for log in logs)
+
+    try:
+        wait_for(both_training, timeout=120)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out + err
+    records = ends(tmp_path)
+    assert [(r["status"], r["returncode"], r["resumable"]) for r in records] == [("interrupted", 75, True)] * 2
+
+    again = run_tool(*args, cwd=tmp_path, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "continuing 2 runs that were stopped early from their checkpoints" in again.stdout
+    folders = run_folders(tmp_path)
+    assert [f.rsplit("__", 1)[0] for f in folders] == [
+        "InvertedPendulum-v4__vsop__1",
+        "InvertedPendulum-v4__vsop_no_relu__1",
+    ]
+    every_iteration = list(range(batch, total + 1, batch))
+    for folder in folders:
+        points = common.load_scalars(tmp_path / "runs" / folder, (common.SPS_TAG, "charts/learning_rate"))
+        assert [p[0] for p in points["charts/learning_rate"]] == every_iteration, folder
+        # SPS is left out where a process has no measurement yet (its first iteration), never doubled.
+        sps_steps = [p[0] for p in points[common.SPS_TAG]]
+        assert sps_steps == sorted(set(sps_steps)) and set(sps_steps) <= set(every_iteration)
+        assert sps_steps[-1] == total and len(sps_steps) >= len(every_iteration) - 2
+
+    out_dir = tmp_path / "report"
+    argv = [str(tmp_path / "runs"), "--out", str(out_dir), "--reps", "200", "--poi-reps", "50"]
+    assert report.main([*argv, "--compare", "vsop", "vsop_no_relu"]) == 0
+    rows = {r["exp_name"]: r for r in csv.DictReader((out_dir / "final_scores.csv").open())}
+    assert set(rows) == {"vsop", "vsop_no_relu"}
+    assert all(r["num_seeds"] == "1" for r in rows.values())
+    assert (out_dir / "curves_InvertedPendulum-v4.png").stat().st_size > 1000
