@@ -28,3 +28,45 @@ def test_resumed_run_is_read_as_one(tmp_path: Path):
     # The purge applies to every tag, also one the resumed run did not log again.
     assert [p[0] for p in points["charts/episodic_return"]] == [1, 2, 3, 4, 5]
     assert points["losses/none"] == []
+
+
+def test_normalised_args():
+    norm = common.normalise_args
+    assert norm(["--x=1", "--y", "a", "b", "--flag"]) == norm(["--flag", "--y", "a", "b", "--x", "1"])
+    assert norm(["--x=1"]) == [["--x", ["1"]]]
+    # negative numbers are values, not flags
+    assert norm(["--lr", "-3e-4", "--n", "-1", "--inf", "-inf"]) == [
+        ["--inf", ["-inf"]],
+        ["--lr", ["-3e-4"]],
+        ["--n", ["-1"]],
+    ]
+    # a repeated flag keeps both occurrences in order: which one counts is the script's business
+    assert norm(["--x", "1", "--x", "2"]) != norm(["--x", "2", "--x", "1"])
+    assert norm(["--x", "1"]) != norm(["--x", "2"]) and norm(["--a"]) != norm(["--a", "v"])
+
+
+def test_run_key_and_config_identity(tmp_path: Path):
+    a, b, c = tmp_path / "a.toml", tmp_path / "b.toml", tmp_path / "c.toml"
+    a.write_text("lr = 0.001\nwidth = 64\n")
+    b.write_text("# the same settings\nwidth = 64\nlr = 1e-3\n")
+    c.write_text("lr = 0.002\nwidth = 64\n")
+    assert common.config_identity(a) == common.config_identity(b) != common.config_identity(c)
+    assert common.config_identity(None) is None
+    key = common.run_key("t.py", "a", common.config_identity(a), "Toy-v0", 1, ["--x=1"])
+    assert key == common.run_key("t.py", "a", common.config_identity(b), "Toy-v0", 1, ["--x", "1"])
+    assert key != common.run_key("t.py", "a", common.config_identity(c), "Toy-v0", 1, ["--x", "1"])
+    assert key != common.run_key("t.py", "a", common.config_identity(a), "Toy-v0", 2, ["--x", "1"])
+    assert str(tmp_path) not in key
+
+
+def test_help_shows_defaults_and_keeps_the_description(capsys):
+    p = common.ArgumentParser(prog="t", description="Usage:\n    t --n 3\n\nkept   as written")
+    p.add_argument("--n", type=int, default=20, help="how many")
+    p.add_argument("--names", nargs="+", default=["a", "b"], help="names")
+    p.add_argument("--off", action="store_true", help="a switch")
+    p.add_argument("--maybe", default=None, help="nothing by default")
+    p.add_argument("--zero", type=float, default=0.0, help="zero")
+    text = " ".join(p.format_help().split())
+    assert "Usage: t --n 3" in text and "\n    t --n 3\n" in p.format_help() and "kept   as written" in p.format_help()
+    assert "how many (default: 20)" in text and "names (default: a b)" in text and "zero (default: 0.0)" in text
+    assert "a switch (default" not in text and "nothing by default (default" not in text
