@@ -54,14 +54,16 @@ from benchmark.common import (
     LEDGER_NAME,
     LOG_DIR_NAME,
     RETURN_TAG,
+    SPS_TAG,
     ArgumentParser,
     RunName,
     UsageError,
     exit_on_usage_error,
     has_event_files,
+    ledger_records,
     load_scalars,
     parse_run_name,
-    read_ledger,
+    record_run_dir,
     refuse_overwrite,
     safe_filename,
     warn,
@@ -77,38 +79,58 @@ class RunData:
     path: Path
     steps: np.ndarray  # global step of each finished episode, ascending
     returns: np.ndarray  # its episodic return
+    last_step: int = 0  # the last global step the run logged
 
 
 # ----------------------------------------------------------------------------- loading
 
 
-def _failed_run_dirs(folder: Path) -> dict[Path, int]:
-    """Run folders that run.py's ledger in `folder` (if any) records as failed, with their exit code."""
-    failed = {}
-    for record in read_ledger(folder / LEDGER_NAME).values():
-        if record.get("run_dir") and record.get("returncode") != 0:
-            failed[Path(record["run_dir"]).resolve()] = record["returncode"]
-    return failed
+def _ledger_verdicts(folder: Path) -> dict[Path, str]:
+    """Run folders that run.py's ledger in `folder` (if any) says are not finished, each with the reason.
+
+    A folder's verdict is its last record's: an interrupted run that was continued and finished is fine.
+    """
+    last: dict[Path, dict] = {}
+    for record in ledger_records(folder / LEDGER_NAME):
+        run_dir = record_run_dir(record, folder)
+        if run_dir is not None:
+            last[run_dir.resolve()] = record
+    verdicts = {}
+    for run_dir, record in last.items():
+        status, rc = record.get("status"), record.get("returncode")
+        if status == "failed":
+            verdicts[run_dir] = f"run.py's ledger says this run failed (exit {rc})"
+        elif status == "interrupted":
+            verdicts[run_dir] = (
+                f"run.py's ledger says this run was stopped early (exit {rc}) and has not finished;"
+                " start its grid again to continue it"
+            )
+        elif status != "finished":
+            verdicts[run_dir] = "run.py's ledger says this run has not finished (it is running, or run.py was killed)"
+    return verdicts
 
 
 def load_run(path: Path, name: RunName, tag: str) -> RunData | None:
     try:
-        points = load_scalars(path, (tag,))[tag]
+        scalars = load_scalars(path, (tag, SPS_TAG))
     except Exception as e:  # a truncated or foreign file; tensorboard raises many kinds
         warn(f"skipping {path}: cannot read its event files ({type(e).__name__}: {e})")
         return None
+    points = scalars[tag]
     if not points:
         warn(f"skipping {path}: no {tag} points in its event files")
         return None
     steps = np.array([p[0] for p in points], dtype=np.float64)
     values = np.array([p[2] for p in points], dtype=np.float64)
+    # The run's length: its last iteration (charts/SPS), or its last episode where it logs no SPS.
+    last_step = int(max([p[0] for p in points] + [p[0] for p in scalars[SPS_TAG]]))
     if not np.all(np.isfinite(values)):
         warn(f"{path}: dropping {int(np.sum(~np.isfinite(values)))} non-finite returns")
         keep = np.isfinite(values)
         steps, values = steps[keep], values[keep]
         if len(values) == 0:
             return None
-    return RunData(name, path, steps, values)
+    return RunData(name, path, steps, values, last_step)
 
 
 def discover(paths: list[Path], tag: str = RETURN_TAG) -> list[RunData]:
@@ -122,12 +144,12 @@ def discover(paths: list[Path], tag: str = RETURN_TAG) -> list[RunData]:
             if folder in seen:
                 continue
             seen.add(folder)
-            failed = _failed_run_dirs(folder)
+            verdicts = _ledger_verdicts(folder)
             dirnames[:] = sorted(d for d in dirnames if d != LOG_DIR_NAME)
             for d in list(dirnames):
                 sub = (folder / d).resolve()
-                if sub in failed:
-                    warn(f"skipping {sub}: run.py's ledger says this run failed (exit {failed[sub]})")
+                if sub in verdicts:
+                    warn(f"skipping {sub}: {verdicts[sub]}")
                     dirnames.remove(d)
                     seen.add(sub)
             if not has_event_files(folder):
@@ -197,6 +219,16 @@ def interval(scores: np.ndarray, func, reps: int, seed: int):
     return point["x"], ci["x"]
 
 
+def mean_over_seeds(scores: np.ndarray, reps: int, seed: int) -> tuple[float, tuple[float, float] | None]:
+    """The mean of per-seed scores and its 95% bootstrap CI; no CI from a single seed."""
+    from rliable import metrics
+
+    if len(scores) < 2:
+        return float(np.mean(scores)), None
+    point, ci = interval(scores[:, None], lambda s: np.array([metrics.aggregate_mean(s)]), reps, seed)
+    return float(point[0]), (float(ci[0, 0]), float(ci[1, 0]))
+
+
 def episode_curve(run: RunData) -> tuple[np.ndarray, np.ndarray]:
     """Episodes that ended on the same global step (vector envs) are averaged, so steps are strictly increasing."""
     steps, inverse = np.unique(run.steps, return_inverse=True)
@@ -205,9 +237,25 @@ def episode_curve(run: RunData) -> tuple[np.ndarray, np.ndarray]:
     return steps, sums / counts
 
 
-def step_grid(runs: list[RunData], num_points: int) -> np.ndarray:
+def smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over the last `window` points (fewer at the start); window 1 leaves the values as they are."""
+    if window <= 1:
+        return values
+    sums = np.cumsum(np.concatenate([[0.0], values]))
+    idx = np.arange(1, len(values) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (sums[idx] - sums[lo]) / (idx - lo)
+
+
+def common_range(runs: list[RunData]) -> tuple[float, float]:
+    """The steps every run covers: from the latest first episode to the earliest last episode."""
     first = max(r.steps[0] for r in runs)
     last = min(r.steps[-1] for r in runs)
+    return first, max(first, last)
+
+
+def step_grid(runs: list[RunData], num_points: int) -> np.ndarray:
+    first, last = common_range(runs)
     if last <= first:
         return np.array([last])
     return np.linspace(first, last, num_points)
@@ -216,6 +264,15 @@ def step_grid(runs: list[RunData], num_points: int) -> np.ndarray:
 def final_score(run: RunData, last_n: int) -> float:
     # run.steps is sorted, so the tail is the last episodes in training order.
     return float(np.mean(run.returns[-last_n:]))
+
+
+def area_under_curve(run: RunData, lo: float, hi: float) -> float:
+    """The mean return over steps [lo, hi]: the area under the run's (linearly interpolated) curve over its width."""
+    xs, ys = episode_curve(run)
+    if hi <= lo:
+        return float(np.interp(lo, xs, ys))
+    knots = np.concatenate([[lo], xs[(xs > lo) & (xs < hi)], [hi]])  # exact for a piecewise linear curve
+    return float(np.trapezoid(np.interp(knots, xs, ys), knots) / (hi - lo))
 
 
 def aggregate_metrics(scores: np.ndarray) -> np.ndarray:
@@ -240,6 +297,22 @@ def score_matrix(per_env: dict[str, np.ndarray], envs: list[str], who: str) -> n
     return np.stack([per_env[e][:n] for e in envs], axis=1)
 
 
+@dataclass
+class Scores:
+    """One env and exp name: per-seed and summarised final scores and AUCs."""
+
+    runs: list[RunData]
+    finals: np.ndarray
+    aucs: np.ndarray
+    final: tuple[float, tuple[float, float] | None]
+    auc: tuple[float, tuple[float, float] | None]
+    short: list[RunData]  # seeds with fewer than --last-n episodes
+
+    @property
+    def steps(self) -> tuple[int, int]:
+        return min(r.last_step for r in self.runs), max(r.last_step for r in self.runs)
+
+
 # ----------------------------------------------------------------------------- output
 
 
@@ -247,21 +320,90 @@ def fmt_ci(point: float, lo: float, hi: float, digits: int) -> str:
     return f"{point:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
-def plot_curves(path: Path, env_id: str, curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]) -> None:
+def fmt_estimate(point: float, ci: tuple[float, float] | None, digits: int, no_ci: str = "1 seed, no CI") -> str:
+    return fmt_ci(point, *ci, digits) if ci is not None else f"{point:.{digits}f} ({no_ci})"
+
+
+def fmt_steps(lo: float, hi: float | None = None) -> str:
+    """3000000 -> 3M, 200000 -> 200k, 200704 -> 200,704; a range where lo and hi differ."""
+
+    def one(x: float) -> str:
+        x = int(round(x))
+        if x >= 1_000_000 and x % 100_000 == 0:
+            return f"{x / 1_000_000:g}M"
+        if x >= 1_000 and x % 100 == 0:
+            return f"{x / 1_000:g}k"
+        return f"{x:,}"
+
+    return one(lo) if hi is None or int(hi) == int(lo) else f"{one(lo)}-{one(hi)}"
+
+
+def fmt_count(lo: int, hi: int, what: str) -> str:
+    return f"{lo} {what}{'s' if hi != 1 else ''}" if lo == hi else f"{lo}-{hi} {what}s"
+
+
+def plot_curves(
+    path: Path, title: str, curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None, int]], ylabel: str
+) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for exp, (grid, mean, ci, n) in curves.items():
         (line,) = ax.plot(grid, mean, label=f"{exp} (n={n})", marker="o" if len(grid) == 1 else None)
-        ax.fill_between(grid, ci[0], ci[1], color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set_title(env_id)
+        if ci is not None:
+            ax.fill_between(grid, ci[0], ci[1], color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_title(title)
     ax.set_xlabel("global step")
-    ax.set_ylabel("episodic return")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def overlapping_tick_labels(fig) -> list[tuple[str, str]]:
+    """Pairs of x tick labels of a figure's axes whose boxes overlap, within an axis or across neighbours."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = []
+    for ax in fig.axes:
+        labels = [t for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+        lo, hi = ax.get_xlim()
+        labels = [t for t in labels if min(lo, hi) - 1e-9 <= t.get_position()[0] <= max(lo, hi) + 1e-9]
+        boxes += [(t.get_text(), t.get_window_extent(renderer)) for t in labels]
+    clashes = []
+    for i, (text_a, a) in enumerate(boxes):
+        for text_b, b in boxes[i + 1 :]:
+            if a.x0 < b.x1 and b.x0 < a.x1 and a.y0 < b.y1 and b.y0 < a.y1:
+                clashes.append((text_a, text_b))
+    return clashes
+
+
+def plot_aggregate(points: dict, cis: dict, exps: list[str]):
+    """rliable's interval plot, with as many x ticks per metric as fit without overlapping labels."""
+    from matplotlib.ticker import MaxNLocator
+    from rliable import plot_utils
+
+    # rliable sizes rows for many algorithms; keep a few readable and the x label clear of the ticks.
+    height = max(0.37 * len(exps), 1.6)
+    fig, axes = plot_utils.plot_interval_estimates(
+        points,
+        cis,
+        METRIC_NAMES,
+        algorithms=exps,
+        xlabel="Normalized score",
+        row_height=height / len(exps),
+        xlabel_y_coordinate=-0.45 / height,
+        wspace=0.25,
+    )
+    for ticks in (4, 3, 2):
+        for ax in np.atleast_1d(axes):
+            ax.xaxis.set_major_locator(MaxNLocator(ticks))
+            ax.tick_params(axis="x", labelsize="large")
+        if not overlapping_tick_labels(fig):
+            break
+    return fig
 
 
 def write_csv(path: Path, header: list[str], rows: list[list]) -> None:
@@ -286,16 +428,17 @@ def parse_args(argv: list[str]):
     p.add_argument("--out", type=Path, required=True, help="folder for the figures and tables")
     p.add_argument("--last-n", type=int, default=20, help="episodes per seed in the final score")
     p.add_argument("--num-points", type=int, default=100, help="points of the learning-curve step grid")
+    p.add_argument("--smooth", type=int, default=1, help="plot each seed's trailing mean over this many episodes")
     p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE, help="CSV of random and reference scores")
     p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="probability that exp A improves on exp B")
-    p.add_argument("--exp-names", nargs="+", help="only these exp names, in this order")
-    p.add_argument("--env-ids", nargs="+", help="only these env ids")
+    p.add_argument("--exp-names", nargs="+", help="only these exp names, in this order (default: all)")
+    p.add_argument("--env-ids", nargs="+", help="only these env ids (default: all)")
     p.add_argument("--reps", type=int, default=10000, help="bootstrap resamples for the CIs")
     p.add_argument("--poi-reps", type=int, default=2000, help="bootstrap resamples for the probability of improvement")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     p.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
     args = p.parse_args(argv)
-    for flag in ("last_n", "num_points", "reps", "poi_reps"):
+    for flag in ("last_n", "num_points", "smooth", "reps", "poi_reps"):
         if getattr(args, flag) < 1:
             raise UsageError(f"--{flag.replace('_', '-')} must be at least 1")
     if not args.reference.is_file():
@@ -322,6 +465,14 @@ def select(data: dict[str, dict[str, list[RunData]]], args) -> tuple[dict[str, d
     return {env: by_exp for env, by_exp in data.items() if by_exp}, exps
 
 
+def curve_title(env: str, by_exp: dict[str, list[RunData]]) -> str:
+    all_runs = [r for runs in by_exp.values() for r in runs]
+    seeds = [len(runs) for runs in by_exp.values()]
+    steps = fmt_steps(min(r.last_step for r in all_runs), max(r.last_step for r in all_runs))
+    per_exp = " per exp name" if len(by_exp) > 1 else ""
+    return f"{env}: {steps} steps, {fmt_count(min(seeds), max(seeds), 'seed')}{per_exp}"
+
+
 def write_curves(out: Path, data: dict[str, dict[str, list[RunData]]], args) -> None:
     rows = []
     for env, by_exp in data.items():
@@ -332,46 +483,146 @@ def write_curves(out: Path, data: dict[str, dict[str, list[RunData]]], args) -> 
             warn(f"{env}: curves stop at step {grid[-1]:.0f}, where the shortest run ends (the longest: {longest:.0f})")
         curves = {}
         for exp, runs in by_exp.items():
-            ys = np.stack([np.interp(grid, *episode_curve(r)) for r in runs])  # (seeds, points)
-            mean, ci = interval(ys[:, None, :], lambda s: np.mean(s, axis=0)[0], args.reps, args.seed)
+            ys = []
+            for r in runs:
+                xs, values = episode_curve(r)
+                ys.append(np.interp(grid, xs, smooth(values, args.smooth)))
+            ys = np.stack(ys)  # (seeds, points)
+            if len(runs) > 1:
+                mean, ci = interval(ys[:, None, :], lambda s: np.mean(s, axis=0)[0], args.reps, args.seed)
+            else:
+                mean, ci = ys[0], None
             curves[exp] = (grid, mean, ci, len(runs))
-            rows += [[env, exp, len(runs), *map(_num, point)] for point in zip(grid, mean, ci[0], ci[1])]
-        plot_curves(out / f"curves_{safe_filename(env)}.png", env, curves)
+            lows = ci[0] if ci is not None else [""] * len(grid)
+            highs = ci[1] if ci is not None else [""] * len(grid)
+            rows += [
+                [env, exp, len(runs), *map(_num, p), _num(lo), _num(hi)]
+                for p, lo, hi in zip(zip(grid, mean), lows, highs)
+            ]
+        ylabel = "episodic return" + (f" (trailing mean of {args.smooth} episodes)" if args.smooth > 1 else "")
+        plot_curves(out / f"curves_{safe_filename(env)}.png", curve_title(env, by_exp), curves, ylabel)
     write_csv(out / "curves.csv", ["env_id", "exp_name", "num_seeds", "step", "mean", "ci_low", "ci_high"], rows)
 
 
-def write_final_scores(out: Path, data, exps: list[str], args) -> dict[str, dict[str, np.ndarray]]:
-    """Writes the tables; returns {exp: {env: per-seed final scores}}."""
-    from rliable import metrics
-
-    finals: dict[str, dict[str, np.ndarray]] = defaultdict(dict)
-    rows, md_rows = [], []
+def compute_scores(data, args) -> dict[str, dict[str, Scores]]:
+    """{env: {exp: Scores}}, with warnings for what makes the numbers less than they look."""
+    out: dict[str, dict[str, Scores]] = {}
     for env, by_exp in data.items():
-        md_row = [env]
+        all_runs = [r for runs in by_exp.values() for r in runs]
+        lo, hi = common_range(all_runs)
+        out[env] = {}
+        for exp, runs in by_exp.items():
+            finals = np.array([final_score(r, args.last_n) for r in runs])
+            aucs = np.array([area_under_curve(r, lo, hi) for r in runs])
+            short = [r for r in runs if len(r.returns) < args.last_n]
+            for r in short:
+                warn(
+                    f"{env} {exp} seed {r.name.seed}: {len(r.returns)} episodes, fewer than --last-n {args.last_n};"
+                    " its final score is the mean of all of them"
+                )
+            out[env][exp] = Scores(
+                runs,
+                finals,
+                aucs,
+                mean_over_seeds(finals, args.reps, args.seed),
+                mean_over_seeds(aucs, args.reps, args.seed),
+                short,
+            )
+        lengths = {exp: s.steps for exp, s in out[env].items()}
+        shortest, longest = min(v[0] for v in lengths.values()), max(v[1] for v in lengths.values())
+        if longest > shortest:
+            shown = ", ".join(f"{exp}: {fmt_steps(*v)}" for exp, v in lengths.items())
+            warn(
+                f"{env}: runs of different lengths ({shown} steps); final scores compare runs at different"
+                f" points of training, and AUCs cover steps {lo:.0f}-{hi:.0f} only"
+            )
+    single = [f"{env} {exp}" for env, by_exp in out.items() for exp, s in by_exp.items() if len(s.runs) == 1]
+    if single:
+        warn(f"one seed only ({', '.join(single)}): no confidence intervals there")
+    return out
+
+
+def write_final_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: list[str], args) -> str:
+    """Writes the per-env and per-seed tables; returns the markdown of the per-env one."""
+    rows, md_rows, seed_rows, seed_md = [], [], [], []
+    notes: list[str] = []
+    for env, by_exp in scores.items():
+        lo, hi = common_range([r for s in by_exp.values() for r in s.runs])
+        lengths = {s.steps for s in by_exp.values()}
+        uneven = min(v[0] for v in lengths) != max(v[1] for v in lengths)
         for exp in exps:
-            runs = by_exp.get(exp)
-            if not runs:
-                md_row.append("–")
+            s = by_exp.get(exp)
+            if s is None:
                 continue
-            scores = np.array([final_score(r, args.last_n) for r in runs])
-            finals[exp][env] = scores
-            point, ci = interval(scores[:, None], lambda s: np.array([metrics.aggregate_mean(s)]), args.reps, args.seed)
-            seeds = " ".join(str(r.name.seed) for r in runs)
-            rows.append([env, exp, len(runs), seeds, _num(point[0]), _num(ci[0, 0]), _num(ci[1, 0])])
-            md_row.append(fmt_ci(point[0], ci[0, 0], ci[1, 0], 1) + f" (n={len(runs)})")
-        md_rows.append(md_row)
-    write_csv(out / "final_scores.csv", ["env_id", "exp_name", "num_seeds", "seeds", "mean", "ci_low", "ci_high"], rows)
-    (out / "final_scores.md").write_text(
-        f"# Final scores\n\nMean episodic return of the last {args.last_n} episodes of each seed; mean over seeds"
-        f" with a 95% bootstrap CI in brackets, n = number of seeds.\n\n" + md_table(["env"] + exps, md_rows)
+            (f, fci), (a, aci) = s.final, s.auc
+            seeds = " ".join(str(r.name.seed) for r in s.runs)
+            fewest = min(len(r.returns) for r in s.runs)
+            rows.append(
+                [env, exp, len(s.runs), seeds, *s.steps, min(fewest, args.last_n)]
+                + [_num(f), *(map(_num, fci) if fci else ["", ""]), _num(a), *(map(_num, aci) if aci else ["", ""])]
+                + [_num(lo), _num(hi)]
+            )
+            mark = " †" if s.short else ""
+            steps = fmt_steps(*s.steps) + (" ‡" if uneven else "")
+            md_rows.append([env, exp, steps, str(len(s.runs)), fmt_estimate(f, fci, 1) + mark, fmt_estimate(a, aci, 1)])
+            for r, fs, au in zip(s.runs, s.finals, s.aucs):
+                used = min(len(r.returns), args.last_n)
+                seed_rows.append(
+                    [env, exp, r.name.seed, r.last_step, len(r.returns), used, _num(fs), _num(au), r.path.name]
+                )
+                seed_md.append(
+                    [
+                        env,
+                        exp,
+                        str(r.name.seed),
+                        f"{r.last_step:,}",
+                        str(len(r.returns)),
+                        f"{fs:.1f}" + (" †" if used < args.last_n else ""),
+                        f"{au:.1f}",
+                    ]
+                )
+        if uneven:
+            notes.append(f"‡ {env}: its runs have different lengths; AUCs cover steps {lo:,.0f}-{hi:,.0f}.")
+    if any(s.short for by_exp in scores.values() for s in by_exp.values()):
+        notes.insert(
+            0, f"† some seed has fewer than {args.last_n} episodes: its final score is the mean of all it has."
+        )
+    header = ["env_id", "exp_name", "num_seeds", "seeds", "steps_min", "steps_max", "final_episodes_min"]
+    header += ["mean", "ci_low", "ci_high", "auc", "auc_ci_low", "auc_ci_high", "auc_from_step", "auc_to_step"]
+    write_csv(out / "final_scores.csv", header, rows)
+    seed_header = ["env_id", "exp_name", "seed", "steps", "episodes", "final_episodes", "final_score", "auc", "run"]
+    write_csv(out / "final_scores_per_seed.csv", seed_header, seed_rows)
+    explain = (
+        f"Final score: the mean episodic return of the last {args.last_n} episodes of a seed. AUC (area under the"
+        " curve, a sample-efficiency score): the mean episodic return over training, i.e. the area under the seed's"
+        " learning curve over the steps that every run of the env covers, divided by the number of those steps."
+        " Steps: the global steps the seeds ran."
     )
-    return finals
+    md = (
+        "# Final scores\n\n"
+        + explain
+        + " Mean over seeds with a 95% bootstrap CI in brackets (none from one seed).\n\n"
+        + md_table(["env", "exp", "steps", "seeds", "final score", "AUC"], md_rows)
+        + ("\n" + "\n\n".join(notes) + "\n" if notes else "")
+    )
+    (out / "final_scores.md").write_text(md)
+    (out / "final_scores_per_seed.md").write_text(
+        "# Final scores per seed\n\n"
+        + explain
+        + "\n\n"
+        + md_table(["env", "exp", "seed", "steps", "episodes", "final score", "AUC"], seed_md)
+        + (
+            f"\n† fewer than {args.last_n} episodes: the mean of all it has.\n"
+            if any(r[-2].endswith("†") for r in seed_md)
+            else ""
+        )
+    )
+    return md
 
 
-def write_aggregate(out: Path, envs: list[str], exps: list[str], finals, args) -> str:
-    """Aggregate metrics over the envs with reference scores; returns the markdown."""
+def write_aggregate(out: Path, envs: list[str], exps: list[str], finals, args) -> tuple[str, dict]:
+    """Aggregate metrics over the envs with reference scores; returns the markdown and {exp: (point, ci, seeds)}."""
     import matplotlib.pyplot as plt
-    from rliable import plot_utils
 
     refs = read_reference(args.reference)
     agg_envs = []
@@ -391,44 +642,37 @@ def write_aggregate(out: Path, envs: list[str], exps: list[str], finals, args) -
     if not agg_envs:
         warn("no env has reference scores and runs of every exp name: no aggregate metrics")
         write_csv(out / "aggregate.csv", header, [])
-        return "# Aggregate metrics\n\nNo env had reference scores and runs of every exp name.\n"
+        return "# Aggregate metrics\n\nNo env had reference scores and runs of every exp name.\n", {}
 
-    rows, md_rows, points, cis = [], [], {}, {}
+    rows, md_rows, points, cis, summary = [], [], {}, {}, {}
     for exp in exps:
         normalised = {e: (finals[exp][e] - refs[e][0]) / (refs[e][1] - refs[e][0]) for e in agg_envs}
         matrix = score_matrix(normalised, agg_envs, exp)
         points[exp], cis[exp] = p, ci = interval(matrix, aggregate_metrics, args.reps, args.seed)
-        rows.append(
-            [exp, matrix.shape[0]] + [_num(v) for i in range(len(METRIC_NAMES)) for v in (p[i], ci[0, i], ci[1, i])]
-        )
+        one = matrix.shape[0] == 1  # resampling one seed per env gives that seed back: no interval
+        summary[exp] = (p, None if one else ci, matrix.shape[0])
+        values = [v for i in range(len(METRIC_NAMES)) for v in (p[i], *(("", "") if one else (ci[0, i], ci[1, i])))]
+        rows.append([exp, matrix.shape[0]] + [v if v == "" else _num(v) for v in values])
         md_rows.append(
-            [exp, str(matrix.shape[0])] + [fmt_ci(p[i], ci[0, i], ci[1, i], 3) for i in range(len(METRIC_NAMES))]
+            [exp, str(matrix.shape[0])]
+            + [fmt_estimate(p[i], None if one else (ci[0, i], ci[1, i]), 3) for i in range(len(METRIC_NAMES))]
         )
     write_csv(out / "aggregate.csv", header, rows)
 
-    # rliable sizes rows for many algorithms; keep a few readable and the x label clear of the ticks.
-    height = max(0.37 * len(exps), 1.6)
-    fig, _ = plot_utils.plot_interval_estimates(
-        points,
-        cis,
-        METRIC_NAMES,
-        algorithms=exps,
-        xlabel="Normalized score",
-        row_height=height / len(exps),
-        xlabel_y_coordinate=-0.45 / height,
-    )
+    fig = plot_aggregate(points, cis, exps)
     fig.savefig(out / "aggregate.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
-    return (
+    md = (
         "# Aggregate metrics\n\n"
         f"Final scores normalised per env as (score - random) / (reference - random) with {args.reference.name};"
-        f" 95% stratified-bootstrap CIs (rliable, {args.reps} resamples) in brackets.\n\n"
+        f" 95% stratified-bootstrap CIs (rliable, {args.reps} resamples) in brackets (none from one seed).\n\n"
         f"Envs ({len(agg_envs)}): {', '.join(agg_envs)}\n\n" + md_table(["exp", "seeds"] + METRIC_NAMES, md_rows)
     )
+    return md, summary
 
 
-def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args) -> str:
-    """P(a > b) with its CI; returns the markdown."""
+def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args) -> tuple[str, str]:
+    """P(a > b) with its CI; returns the markdown and a one-line summary."""
     import matplotlib.pyplot as plt
     from rliable import library as rly
     from rliable import metrics, plot_utils
@@ -441,23 +685,50 @@ def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args
         {pair: [xa, xb]}, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=args.poi_reps
     )
     p, lo, hi = float(point[pair][0]), float(ci[pair][0, 0]), float(ci[pair][1, 0])
+    one = xa.shape[0] == 1 and xb.shape[0] == 1
+    if one:
+        warn(f"--compare: one seed each of {a} and {b}: P({a} > {b}) has no confidence interval")
     write_csv(
         out / "probability_of_improvement.csv",
         ["a", "b", "probability", "ci_low", "ci_high", "envs"],
-        [[a, b, _num(p), _num(lo), _num(hi), " ".join(shared)]],
+        [[a, b, _num(p), "" if one else _num(lo), "" if one else _num(hi), " ".join(shared)]],
     )
     ax = plot_utils.plot_probability_of_improvement({pair: np.array([p])}, {pair: np.array([lo, hi])})
     ax.figure.savefig(out / "probability_of_improvement.png", dpi=120, bbox_inches="tight")
     plt.close(ax.figure)
-    print(f"P({a} > {b}) = {fmt_ci(p, lo, hi, 3)}")
-    return (
-        f"\n## Probability of improvement\n\nP({a} > {b}) = {fmt_ci(p, lo, hi, 3)} over {len(shared)} envs"
-        f" ({', '.join(shared)}), 95% stratified-bootstrap CI ({args.poi_reps} resamples).\n"
-    )
+    text = f"P({a} > {b}) = {fmt_estimate(p, None if one else (lo, hi), 3, 'one seed each, no CI')}"
+    how = "" if one else f", 95% stratified-bootstrap CI ({args.poi_reps} resamples)"
+    md = f"\n## Probability of improvement\n\n{text} over {len(shared)} envs ({', '.join(shared)}){how}.\n"
+    return md, f"{text} over {len(shared)} envs"
+
+
+def print_summary(
+    scores: dict[str, dict[str, Scores]], exps: list[str], aggregate: dict, improvement: str | None
+) -> None:
+    width = max(len(x) for x in exps)
+    for env, by_exp in scores.items():
+        runs = [r for s in by_exp.values() for r in s.runs]
+        print(f"{env} ({fmt_steps(min(r.last_step for r in runs), max(r.last_step for r in runs))} steps):")
+        for exp in exps:
+            s = by_exp.get(exp)
+            if s is not None:
+                print(
+                    f"  {exp:<{width}}  final {fmt_estimate(*s.final, 1)}  AUC {fmt_estimate(*s.auc, 1)}"
+                    f"  ({fmt_count(len(s.runs), len(s.runs), 'seed')})"
+                )
+    if aggregate:
+        iqm = METRIC_NAMES.index("IQM")
+        shown = ", ".join(
+            f"{exp} {fmt_estimate(p[iqm], None if ci is None else (ci[0, iqm], ci[1, iqm]), 3)}"
+            for exp, (p, ci, _) in aggregate.items()
+        )
+        print(f"IQM of normalised final scores: {shown}")
+    if improvement:
+        print(improvement)
 
 
 def _num(x) -> str:
-    return repr(float(x))  # full precision in the CSVs
+    return "" if isinstance(x, str) and x == "" else repr(float(x))  # full precision in the CSVs; "" for none
 
 
 @exit_on_usage_error
@@ -484,7 +755,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"found {num_runs} runs: {len(envs)} envs, exp names {', '.join(exps)}")
 
     out: Path = args.out
-    names = ["curves.csv", "final_scores.md", "final_scores.csv", "aggregate.md", "aggregate.csv", "aggregate.png"]
+    names = ["curves.csv", "final_scores.md", "final_scores.csv", "final_scores_per_seed.md"]
+    names += ["final_scores_per_seed.csv", "aggregate.md", "aggregate.csv", "aggregate.png"]
     if args.compare:
         names += ["probability_of_improvement.png", "probability_of_improvement.csv"]
     if not args.overwrite:
@@ -492,11 +764,16 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     write_curves(out, data, args)
-    finals = write_final_scores(out, data, exps, args)
-    md = write_aggregate(out, envs, exps, finals, args)
+    scores = compute_scores(data, args)
+    write_final_scores(out, scores, exps, args)
+    finals = {exp: {env: by_exp[exp].finals for env, by_exp in scores.items() if exp in by_exp} for exp in exps}
+    md, aggregate = write_aggregate(out, envs, exps, finals, args)
+    improvement = None
     if args.compare:
-        md += write_improvement(out, *args.compare, shared, finals, args)
+        more, improvement = write_improvement(out, *args.compare, shared, finals, args)
+        md += more
     (out / "aggregate.md").write_text(md)
+    print_summary(scores, exps, aggregate, improvement)
     print(f"wrote {len(envs)} learning-curve figures and the tables to {out}")
     return 0
 

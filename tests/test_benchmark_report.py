@@ -11,12 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.stats
+from rliable import library as rly
+from rliable import metrics
+from torch.utils.tensorboard import SummaryWriter
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-
-pytest.importorskip("rliable", reason="report.py needs the 'benchmark' extra (rliable, matplotlib)")
-from benchmark import report  # noqa: E402
+from benchmark import report
 
 ENVS = ["Hopper-v4", "Walker2d-v4"]
 EXPS = ["alpha", "beta"]
@@ -24,6 +23,7 @@ SEEDS = [1, 2, 3]
 EPISODES = 30
 STEP = 100
 LAST_N = 5
+REPS, POI_REPS = 500, 200
 # random and reference scores of the fixture's reference file: normalised = (x - lo) / (hi - lo)
 REFS = {"Hopper-v4": (0.0, 100.0), "Walker2d-v4": (-50.0, 150.0)}
 
@@ -37,15 +37,16 @@ def returns_of(env: str, exp: str, seed: int) -> np.ndarray:
     return slope * k + offset
 
 
-def write_run(runs: Path, env: str, exp: str, seed: int, returns: np.ndarray, t: int = 1700000000) -> Path:
-    from torch.utils.tensorboard import SummaryWriter
-
+def write_run(
+    runs: Path, env: str, exp: str, seed: int, returns, t: int = 1700000000, step: int = STEP, sps_to: int = 0
+) -> Path:
     folder = runs / f"{env}__{exp}__{seed}__{t}"
-    writer = SummaryWriter(str(folder))
-    for i, r in enumerate(returns):
-        writer.add_scalar("charts/episodic_return", float(r), (i + 1) * STEP)
-        writer.add_scalar("charts/episodic_length", 10.0, (i + 1) * STEP)
-    writer.close()
+    with SummaryWriter(str(folder)) as writer:
+        for i, r in enumerate(returns):
+            writer.add_scalar("charts/episodic_return", float(r), (i + 1) * step)
+            writer.add_scalar("charts/episodic_length", 10.0, (i + 1) * step)
+        if sps_to:
+            writer.add_scalar("charts/SPS", 1000.0, sps_to)
     return folder
 
 
@@ -53,9 +54,42 @@ def final(env: str, exp: str, seed: int) -> float:
     return float(np.mean(returns_of(env, exp, seed)[-LAST_N:]))
 
 
+def auc(env: str, exp: str, seed: int) -> float:
+    # The returns are linear in the step over steps 100..3000, so their mean is the value at the midpoint.
+    k = np.arange(1, EPISODES + 1)
+    return float(np.interp((1 + EPISODES) / 2, k, returns_of(env, exp, seed)))
+
+
 def read_csv(path: Path) -> list[dict]:
     with path.open() as f:
         return list(csv.DictReader(f))
+
+
+def write_refs(path: Path, refs: dict) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_id", "random_score", "random_source", "reference_score", "reference_source"])
+        for env, (lo, hi) in refs.items():
+            w.writerow([env, lo, "test", hi, "test"])
+
+
+def run_report(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    capture = pytest.MonkeyPatch()
+    capture.setattr(sys, "stdout", out)
+    capture.setattr(sys, "stderr", err)
+    try:
+        rc = report.main(argv)
+    finally:
+        capture.undo()
+    return rc, out.getvalue(), err.getvalue()
+
+
+def rliable_ci(scores, func, reps: int, seed: int = 0):
+    """What rliable itself gives for the same matrix, function, resamples and seed."""
+    np.random.seed(seed)
+    point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps)
+    return point["x"], ci["x"]
 
 
 @pytest.fixture(scope="module")
@@ -65,23 +99,38 @@ def fixture_runs(tmp_path_factory) -> Path:
     for env in ENVS + ["Nowhere-v0"]:
         for exp in EXPS:
             for seed in SEEDS:
+                if (env, exp, seed) == ("Hopper-v4", "alpha", 3):
+                    continue
                 write_run(runs, env, exp, seed, returns_of(env, exp, seed))
-    # A run that run.py's ledger records as failed: its (absurd) returns must not count.
+    # Hopper alpha seed 3 was killed after episode 25 and resumed from a checkpoint at episode 20: what the
+    # killed run logged after it (absurd returns) is hidden by the resumed run's purge step.
+    resumed = runs / "Hopper-v4__alpha__3__1700000000"
+    good = returns_of("Hopper-v4", "alpha", 3)
+    write_run(runs, "Hopper-v4", "alpha", 3, list(good[:20]) + [1e6] * 5)
+    with SummaryWriter(str(resumed), purge_step=20 * STEP + 1) as writer:
+        for i in range(20, EPISODES):
+            writer.add_scalar("charts/episodic_return", float(good[i]), (i + 1) * STEP)
+    # Runs that run.py's ledger does not call finished: their (absurd) returns must not count. The failed one
+    # is recorded as an older run.py did (absolute folder, no status), the others by name.
     failed = write_run(runs, "Hopper-v4", "alpha", 7, np.full(EPISODES, 1e6))
-    record = {"key": "k", "returncode": 1, "run_dir": str(failed), "log": "x.log", "command": "x"}
-    (runs / "benchmark_ledger.jsonl").write_text(json.dumps(record) + "\n")
+    write_run(runs, "Hopper-v4", "alpha", 11, np.full(EPISODES, 1e6))
+    write_run(runs, "Hopper-v4", "alpha", 12, np.full(EPISODES, 1e6))
+    records = [
+        {"key": "k7", "returncode": 1, "run_dir": str(failed), "log": "x.log", "command": "x"},
+        {"key": "k11", "status": "interrupted", "returncode": 75, "run_dir": "Hopper-v4__alpha__11__1700000000"},
+        {"key": "k12", "status": "started", "run_dir": "Hopper-v4__alpha__12__1700000000"},
+        # stopped early, then continued to the end: it counts
+        {"key": "kn", "status": "interrupted", "returncode": 75, "run_dir": "Nowhere-v0__alpha__3__1700000000"},
+        {"key": "kn", "status": "finished", "returncode": 0, "run_dir": "Nowhere-v0__alpha__3__1700000000"},
+    ]
+    (runs / "benchmark_ledger.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     # Malformed folders: a name that does not parse, an empty run folder, garbage event data.
     write_run(runs, "Hopper-v4", "alpha", 8, np.full(EPISODES, 1e6)).rename(runs / "not_a_run_folder")
     (runs / "Hopper-v4__alpha__9__1700000000").mkdir()
     garbage = runs / "Hopper-v4__alpha__10__1700000000"
     garbage.mkdir()
     (garbage / "events.out.tfevents.1700000000.host.1.0").write_bytes(b"\x00not an event file" * 10)
-    ref = root / "refs.csv"
-    with ref.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["env_id", "random_score", "random_source", "reference_score", "reference_source"])
-        for env, (lo, hi) in REFS.items():
-            w.writerow([env, lo, "test", hi, "test"])
+    write_refs(root / "refs.csv", REFS)
     return root
 
 
@@ -89,25 +138,10 @@ def fixture_runs(tmp_path_factory) -> Path:
 def report_out(fixture_runs: Path, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
     argv = [str(fixture_runs / "runs"), "--out", str(out), "--last-n", str(LAST_N), "--num-points", "11"]
-    argv += [
-        "--reference",
-        str(fixture_runs / "refs.csv"),
-        "--compare",
-        "alpha",
-        "beta",
-        "--reps",
-        "500",
-        "--poi-reps",
-        "200",
-    ]
-    capture = pytest.MonkeyPatch()
-    err = io.StringIO()
-    capture.setattr(sys, "stderr", err)
-    try:
-        rc = report.main(argv)
-    finally:
-        capture.undo()
-    return rc, out, err.getvalue(), argv
+    argv += ["--reference", str(fixture_runs / "refs.csv"), "--compare", "alpha", "beta"]
+    argv += ["--reps", str(REPS), "--poi-reps", str(POI_REPS)]
+    rc, stdout, err = run_report(argv)
+    return rc, out, err, argv, stdout
 
 
 def normalised_matrix(exp: str) -> np.ndarray:
@@ -115,42 +149,79 @@ def normalised_matrix(exp: str) -> np.ndarray:
 
 
 def test_final_score_table(report_out):
-    rc, out, _, _ = report_out
+    rc, out, _, _, _ = report_out
     assert rc == 0
     rows = {(r["env_id"], r["exp_name"]): r for r in read_csv(out / "final_scores.csv")}
     assert set(rows) == {(e, x) for e in ENVS + ["Nowhere-v0"] for x in EXPS}
+    mean_of = lambda s: np.array([metrics.aggregate_mean(s)])  # noqa: E731
     for (env, exp), row in rows.items():
-        scores = [final(env, exp, s) for s in SEEDS]
+        scores = np.array([final(env, exp, s) for s in SEEDS])
         assert float(row["mean"]) == pytest.approx(np.mean(scores), rel=1e-12, abs=1e-12)
         assert row["num_seeds"] == "3" and row["seeds"] == "1 2 3"
-        # A percentile bootstrap CI of a mean lies within the seeds' range and brackets the mean.
-        assert min(scores) <= float(row["ci_low"]) <= float(row["mean"]) <= float(row["ci_high"]) <= max(scores)
+        assert row["steps_min"] == row["steps_max"] == str(EPISODES * STEP) and row["final_episodes_min"] == "5"
+        # The CI is rliable's for the same scores, resamples and seed, and has a width: the seeds differ.
+        _, ci = rliable_ci(scores[:, None], mean_of, REPS)
+        assert (float(row["ci_low"]), float(row["ci_high"])) == pytest.approx((ci[0, 0], ci[1, 0]), rel=1e-12)
+        assert float(row["ci_high"]) - float(row["ci_low"]) > 1.0
+        # AUC: the mean return over steps 100..3000, with its own CI.
+        aucs = np.array([auc(env, exp, s) for s in SEEDS])
+        assert float(row["auc"]) == pytest.approx(np.mean(aucs), rel=1e-12)
+        _, ci = rliable_ci(aucs[:, None], mean_of, REPS)
+        assert (float(row["auc_ci_low"]), float(row["auc_ci_high"])) == pytest.approx((ci[0, 0], ci[1, 0]), rel=1e-12)
+        assert float(row["auc_ci_high"]) > float(row["auc_ci_low"])
+        assert (row["auc_from_step"], row["auc_to_step"]) == ("100.0", "3000.0")
     md = (out / "final_scores.md").read_text()
     hopper_alpha = rows[("Hopper-v4", "alpha")]
-    assert f"| Hopper-v4 | {float(hopper_alpha['mean']):.1f} [{float(hopper_alpha['ci_low']):.1f}, " in md
-    assert "(n=3)" in md
+    assert (
+        f"| Hopper-v4 | alpha | 3k | 3 | {float(hopper_alpha['mean']):.1f} [{float(hopper_alpha['ci_low']):.1f}, " in md
+    )
+    assert "| env | exp | steps | seeds | final score | AUC |" in md and "†" not in md and "‡" not in md
+
+
+def test_per_seed_table(report_out, fixture_runs):
+    _, out, _, _, _ = report_out
+    rows = read_csv(out / "final_scores_per_seed.csv")
+    assert len(rows) == 3 * 2 * 3
+    for row in rows:
+        env, exp, seed = row["env_id"], row["exp_name"], int(row["seed"])
+        assert float(row["final_score"]) == pytest.approx(final(env, exp, seed), rel=1e-12)
+        assert float(row["auc"]) == pytest.approx(auc(env, exp, seed), rel=1e-12)
+        assert (row["steps"], row["episodes"], row["final_episodes"]) == ("3000", "30", "5")
+        assert row["run"] == f"{env}__{exp}__{seed}__1700000000"
+    md = (out / "final_scores_per_seed.md").read_text()
+    assert f"| Hopper-v4 | alpha | 3 | 3,000 | 30 | {final('Hopper-v4', 'alpha', 3):.1f} |" in md
+
+
+def test_resumed_run_counts_once(report_out):
+    _, out, _, _, _ = report_out
+    rows = {(r["env_id"], r["exp_name"], r["seed"]): r for r in read_csv(out / "final_scores_per_seed.csv")}
+    resumed = rows[("Hopper-v4", "alpha", "3")]
+    assert resumed["episodes"] == str(EPISODES)
+    assert float(resumed["final_score"]) == pytest.approx(final("Hopper-v4", "alpha", 3), rel=1e-12)
 
 
 def test_learning_curves(report_out):
-    _, out, _, _ = report_out
+    _, out, _, _, _ = report_out
     rows = [r for r in read_csv(out / "curves.csv") if r["env_id"] == "Hopper-v4" and r["exp_name"] == "alpha"]
     steps = np.array([float(r["step"]) for r in rows])
     # Every run covers steps 100..3000, so the grid spans exactly that.
     np.testing.assert_allclose(steps, np.linspace(STEP, EPISODES * STEP, 11))
     # Returns are linear in the step, so interpolation is exact: mean over seeds of slope*k + offset.
-    expected = np.mean(
-        [np.interp(steps, np.arange(1, EPISODES + 1) * STEP, returns_of("Hopper-v4", "alpha", s)) for s in SEEDS],
-        axis=0,
+    curves = np.array(
+        [np.interp(steps, np.arange(1, EPISODES + 1) * STEP, returns_of("Hopper-v4", "alpha", s)) for s in SEEDS]
     )
-    np.testing.assert_allclose([float(r["mean"]) for r in rows], expected, rtol=1e-12)
-    assert all(float(r["ci_low"]) <= float(r["mean"]) <= float(r["ci_high"]) for r in rows)
+    np.testing.assert_allclose([float(r["mean"]) for r in rows], curves.mean(axis=0), rtol=1e-12)
+    _, ci = rliable_ci(curves[:, None, :], lambda s: np.mean(s, axis=0)[0], REPS)
+    np.testing.assert_allclose([float(r["ci_low"]) for r in rows], ci[0], rtol=1e-12)
+    np.testing.assert_allclose([float(r["ci_high"]) for r in rows], ci[1], rtol=1e-12)
+    assert all(float(r["ci_high"]) - float(r["ci_low"]) > 1.0 for r in rows)
     for env in ENVS + ["Nowhere-v0"]:
         png = out / f"curves_{env}.png"
         assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_aggregate_matches_direct_computation(report_out):
-    _, out, _, _ = report_out
+    _, out, _, _, _ = report_out
     rows = {r["exp_name"]: r for r in read_csv(out / "aggregate.csv")}
     assert set(rows) == set(EXPS)
     for exp in EXPS:
@@ -159,48 +230,165 @@ def test_aggregate_matches_direct_computation(report_out):
         assert float(rows[exp]["median"]) == pytest.approx(np.median(m.mean(axis=0)), rel=1e-12)
         assert float(rows[exp]["mean"]) == pytest.approx(m.mean(), rel=1e-12)
         assert float(rows[exp]["optimality_gap"]) == pytest.approx(1 - np.minimum(m, 1).mean(), rel=1e-12)
-        for metric in ("median", "iqm", "mean", "optimality_gap"):
-            assert float(rows[exp][f"{metric}_ci_low"]) <= float(rows[exp][metric]) + 1e-12
-            assert float(rows[exp][metric]) <= float(rows[exp][f"{metric}_ci_high"]) + 1e-12
+        _, ci = rliable_ci(m, report.aggregate_metrics, REPS)
+        for i, metric in enumerate(("median", "iqm", "mean", "optimality_gap")):
+            lo, hi = float(rows[exp][f"{metric}_ci_low"]), float(rows[exp][f"{metric}_ci_high"])
+            assert (lo, hi) == pytest.approx((ci[0, i], ci[1, i]), rel=1e-12)
+            assert hi - lo > 0.01
     md = (out / "aggregate.md").read_text()
     assert "Envs (2): Hopper-v4, Walker2d-v4" in md
     assert (out / "aggregate.png").stat().st_size > 1000
 
 
 def test_probability_of_improvement(report_out):
-    _, out, _, _ = report_out
+    _, out, _, _, _ = report_out
     (row,) = read_csv(out / "probability_of_improvement.csv")
     # Direct: per env, the share of (alpha seed, beta seed) pairs that alpha wins (ties count half).
     per_env = []
-    for env in ENVS + ["Nowhere-v0"]:
+    envs = ["Hopper-v4", "Nowhere-v0", "Walker2d-v4"]
+    for env in envs:
         a = [final(env, "alpha", s) for s in SEEDS]
         b = [final(env, "beta", s) for s in SEEDS]
         per_env.append(np.mean([(x > y) + 0.5 * (x == y) for x in a for y in b]))
     assert 0 < np.mean(per_env) < 1  # the fixture is built so that neither side always wins
     assert float(row["probability"]) == pytest.approx(np.mean(per_env), rel=1e-12)
-    assert row["envs"] == "Hopper-v4 Nowhere-v0 Walker2d-v4"  # sorted
-    assert float(row["ci_low"]) <= float(row["probability"]) <= float(row["ci_high"])
+    assert row["envs"] == " ".join(envs)  # sorted
+    xa = np.array([[final(e, "alpha", s) for e in envs] for s in SEEDS])
+    xb = np.array([[final(e, "beta", s) for e in envs] for s in SEEDS])
+    np.random.seed(0)
+    _, ci = rly.get_interval_estimates(
+        {"p": [xa, xb]}, lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=POI_REPS
+    )
+    assert (float(row["ci_low"]), float(row["ci_high"])) == pytest.approx((ci["p"][0, 0], ci["p"][1, 0]), rel=1e-12)
+    assert float(row["ci_high"]) - float(row["ci_low"]) > 0.05
     assert (out / "probability_of_improvement.png").stat().st_size > 1000
 
 
-def test_bad_folders_warned_and_skipped(report_out, fixture_runs):
-    _, out, err, _ = report_out
+def test_summary_on_stdout(report_out):
+    _, out, _, _, stdout = report_out
+    lines = stdout.splitlines()
+    assert lines[0] == "found 18 runs: 3 envs, exp names alpha, beta"
+    rows = {(r["env_id"], r["exp_name"]): r for r in read_csv(out / "final_scores.csv")}
+    r = rows[("Hopper-v4", "alpha")]
+    expect = report.fmt_ci(float(r["mean"]), float(r["ci_low"]), float(r["ci_high"]), 1)
+    assert "Hopper-v4 (3k steps):" in lines
+    assert any(line.startswith("  alpha  final " + expect + "  AUC ") and "(3 seeds)" in line for line in lines)
+    assert any(line.startswith("IQM of normalised final scores: alpha ") for line in lines)
+    assert any(line.startswith("P(alpha > beta) = ") and line.endswith("over 3 envs") for line in lines)
+    assert lines[-1].startswith("wrote 3 learning-curve figures and the tables to ")
+
+
+def test_bad_folders_and_unfinished_runs_warned_and_skipped(report_out, fixture_runs):
+    _, out, err, _, _ = report_out
     runs = fixture_runs / "runs"
     assert f"skipping {runs / 'not_a_run_folder'}: its name is not" in err
     assert f"skipping {runs / 'Hopper-v4__alpha__9__1700000000'}: empty run folder" in err
     assert f"skipping {runs / 'Hopper-v4__alpha__10__1700000000'}" in err
-    assert f"skipping {runs / 'Hopper-v4__alpha__7__1700000000'}: run.py's ledger says this run failed" in err
+    assert f"skipping {runs / 'Hopper-v4__alpha__7__1700000000'}: run.py's ledger says this run failed (exit 1)" in err
+    assert (
+        f"skipping {runs / 'Hopper-v4__alpha__11__1700000000'}: run.py's ledger says this run was stopped early" in err
+    )
+    assert (
+        f"skipping {runs / 'Hopper-v4__alpha__12__1700000000'}: run.py's ledger says this run has not finished" in err
+    )
+    assert "Nowhere-v0__alpha__3" not in err
     assert "Nowhere-v0: no random/reference score" in err
     seeds = {r["seeds"] for r in read_csv(out / "final_scores.csv")}
     assert seeds == {"1 2 3"}
 
 
+@pytest.fixture(scope="module")
+def thin_report(tmp_path_factory):
+    """One seed with fewer episodes than --last-n, runs of different lengths, one seed per exp."""
+    root = tmp_path_factory.mktemp("thin")
+    runs = root / "runs"
+    write_run(runs, "Toy-v0", "solo", 1, np.arange(1.0, 8.0), sps_to=2000)  # 7 episodes at 100..700
+    write_run(runs, "Toy-v0", "other", 1, np.full(20, 50.0), sps_to=2000)  # 20 episodes at 100..2000
+    write_run(runs, "Toy-v0", "long", 1, np.full(20, 10.0), step=200, sps_to=4000)
+    write_run(runs, "Toy-v0", "long", 2, np.full(20, 30.0), step=200, sps_to=4000)
+    write_refs(root / "refs.csv", {"Toy-v0": (0.0, 100.0)})
+    out = root / "out"
+    argv = [str(runs), "--out", str(out), "--last-n", "10", "--reference", str(root / "refs.csv"), "--reps", "100"]
+    argv += ["--poi-reps", "50", "--compare", "solo", "other", "--exp-names", "solo", "other", "long"]
+    rc, stdout, err = run_report(argv)
+    assert rc == 0, err
+    return out, stdout, err
+
+
+def test_thin_data_is_flagged(thin_report):
+    out, stdout, err = thin_report
+    assert "Toy-v0 solo seed 1: 7 episodes, fewer than --last-n 10; its final score is the mean of all of them" in err
+    assert "Toy-v0: runs of different lengths (solo: 2k, other: 2k, long: 4k steps)" in err
+    assert "one seed only (Toy-v0 solo, Toy-v0 other): no confidence intervals there" in err
+    assert "--compare: one seed each of solo and other" in err
+    rows = {r["exp_name"]: r for r in read_csv(out / "final_scores.csv")}
+    assert [r["exp_name"] for r in read_csv(out / "final_scores.csv")] == ["solo", "other", "long"]  # --exp-names
+    assert float(rows["solo"]["mean"]) == 4.0 and rows["solo"]["ci_low"] == "" and rows["solo"]["ci_high"] == ""
+    assert rows["solo"]["final_episodes_min"] == "7" and rows["solo"]["steps_min"] == "2000"
+    assert rows["long"]["steps_min"] == rows["long"]["steps_max"] == "4000"
+    assert float(rows["long"]["ci_low"]) < float(rows["long"]["ci_high"])  # two seeds that differ
+    # AUC over the steps every run covers: from the latest first episode (long: 200) to the earliest last (solo: 700)
+    assert (rows["solo"]["auc_from_step"], rows["solo"]["auc_to_step"]) == ("200.0", "700.0")
+    md = (out / "final_scores.md").read_text()
+    assert "| Toy-v0 | solo | 2k ‡ | 1 | 4.0 (1 seed, no CI) † |" in md
+    assert "† some seed has fewer than 10 episodes" in md and "‡ Toy-v0: its runs have different lengths" in md
+    agg = (out / "aggregate.md").read_text()
+    assert "| solo | 1 | 0.040 (1 seed, no CI) |" in agg
+    assert "P(solo > other) = 0.000 (one seed each, no CI)" in agg
+    assert "P(solo > other) = 0.000 (one seed each, no CI) over 1 envs" in stdout
+    assert "  solo   final 4.0 (1 seed, no CI)" in stdout
+
+
+def test_smoothing_and_titles(tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    write_run(runs, "Toy-v0", "a", 1, np.array([0.0, 10.0, 0.0, 10.0, 0.0, 10.0]), sps_to=600)
+    write_run(runs, "Toy-v0", "a", 2, np.array([0.0, 10.0, 0.0, 10.0, 0.0, 10.0]), sps_to=600)
+    titles = []
+    real = report.plot_curves
+    monkeypatch.setattr(report, "plot_curves", lambda path, title, *a: (titles.append(title), real(path, title, *a)))
+    argv = [str(runs), "--out", str(tmp_path / "out"), "--smooth", "2", "--num-points", "6", "--reps", "50"]
+    assert run_report(argv)[0] == 0
+    means = [float(r["mean"]) for r in read_csv(tmp_path / "out" / "curves.csv")]
+    assert means == [0.0, 5.0, 5.0, 5.0, 5.0, 5.0]  # trailing mean of 2 episodes
+    assert titles == ["Toy-v0: 600 steps, 2 seeds"]
+    assert report.smooth(np.array([1.0, 2.0, 3.0, 4.0]), 3).tolist() == [1.0, 1.5, 2.0, 3.0]
+
+
+def test_aggregate_plot_tick_labels_do_not_overlap():
+    exps = [f"variant_{i}" for i in range(6)]
+    rng = np.random.default_rng(0)
+    points = {x: rng.uniform(0.12345, 1.7) * np.ones(4) for x in exps}
+    cis = {x: np.stack([points[x] - 0.3, points[x] + 0.45]) for x in exps}
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.ticker import MaxNLocator
+    from rliable import plot_utils
+
+    # rliable's own layout overlaps on such numbers; the report's does not.
+    fig, axes = plot_utils.plot_interval_estimates(points, cis, report.METRIC_NAMES, algorithms=exps, max_ticks=8)
+    for ax in axes:
+        ax.xaxis.set_major_locator(MaxNLocator(8))
+    assert report.overlapping_tick_labels(fig)
+    assert report.overlapping_tick_labels(report.plot_aggregate(points, cis, exps)) == []
+
+
 def test_refuses_to_overwrite(report_out, capsys):
-    _, out, _, argv = report_out
+    _, out, _, argv, _ = report_out
     before = (out / "final_scores.csv").read_bytes()
     assert report.main(argv) == 2
     assert "would overwrite" in capsys.readouterr().err
     assert (out / "final_scores.csv").read_bytes() == before
+
+
+def test_help_shows_defaults(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        report.main(["--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--last-n LAST_N episodes per seed in the final score (default: 20)" in text
+    assert "--smooth SMOOTH" in text and "(default: 10000)" in text and "(default: 1)" in text
+    assert "curves_{env}.png per env" in text  # the docstring's layout, kept
 
 
 def test_bad_input_exit_2(tmp_path, capsys):
@@ -209,4 +397,6 @@ def test_bad_input_exit_2(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert report.main([str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
     assert "no runs with episodic returns" in capsys.readouterr().err
+    assert report.main([str(tmp_path / "empty"), "--out", str(tmp_path / "o"), "--smooth", "0"]) == 2
+    assert capsys.readouterr().err == "error: --smooth must be at least 1\n"
     assert not (tmp_path / "o").exists()

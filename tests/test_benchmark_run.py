@@ -501,5 +501,7 @@ def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     assert report.main([*argv, "--compare", "vsop", "vsop_no_relu"]) == 0
     rows = {r["exp_name"]: r for r in csv.DictReader((out_dir / "final_scores.csv").open())}
     assert set(rows) == {"vsop", "vsop_no_relu"}
-    assert all(r["num_seeds"] == "1" for r in rows.values())
+    assert all(r["num_seeds"] == "1" and r["steps_min"] == r["steps_max"] == str(total) for r in rows.values())
+    per_seed = list(csv.DictReader((out_dir / "final_scores_per_seed.csv").open()))
+    assert sorted(r["run"] for r in per_seed) == folders
     assert (out_dir / "curves_InvertedPendulum-v4.png").stat().st_size > 1000
