@@ -44,6 +44,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         default = action.default
         if (
             "%(default)" in text
+            or "(default:" in text
             or action.required
             or default is None
             or default is False

@@ -1,27 +1,38 @@
 """Learning curves, final-score tables and aggregate metrics from tensorboard run folders.
 
 Usage:
-    python benchmark/report.py runs/ --out report/
-    python benchmark/report.py runs/ other_runs/ --out report/ --last-n 20 --compare vsop vsop_no_relu
+    python benchmark/report.py grids/short/runs --out grids/short/report
+    python benchmark/report.py grids/a/runs grids/b/runs --out report/ab --last-n 20 \\
+        --compare vsop vsop_no_relu --exp-names vsop vsop_no_relu --smooth 10
 
 Each path is a run folder or a folder holding run folders (searched
-recursively).  A run folder is named `{env_id}__{exp_name}__{seed}__{time}`
-and holds the tensorboard event files of one training run; its
-`charts/episodic_return` scalars (one point per finished episode, at its
-global step) are what this tool reads.  Folders that are malformed (a name
-that does not parse, unreadable or empty event files, no episodic returns)
-are skipped with a warning naming them, and so are runs that run.py's ledger
-records as failed.  When the same env, exp name and seed appear more than
-once, the newest run is used.
+recursively); give it a grid's own folder (run.py's `--cwd`), not a runs/
+that collects ad-hoc runs too.  A run folder is named
+`{env_id}__{exp_name}__{seed}__{time}` and holds the tensorboard event files
+of one training run, read as one (a resumed run's files together, with what
+its purge step hides left out); its `charts/episodic_return` scalars (one
+point per finished episode, at its global step) are what this tool reads, and
+its last `charts/SPS` step is how long it ran.  Folders that are malformed (a
+name that does not parse, unreadable or empty event files, no episodic
+returns) are skipped with a warning naming them, and so are runs that run.py's
+ledger says failed, were stopped early or have not ended.  When the same env,
+exp name and seed appear more than once, the newest run is used.
 
 Written to `--out` (an existing file there is only replaced with `--overwrite`):
   curves_{env}.png   per env, the mean episodic return over seeds with a 95%
-  curves.csv         bootstrap CI, each seed's returns linearly interpolated
-                     onto a common grid of global steps (`--num-points`) that
-                     spans the steps every run of that env covers;
-  final_scores.md    per env and exp name, the final score: the mean return of
-  final_scores.csv   the last `--last-n` episodes of each seed, then the mean
-                     over seeds and its 95% bootstrap CI;
+  curves.csv         bootstrap CI, each seed's returns (with `--smooth K`, their
+                     trailing mean over K episodes) linearly interpolated onto a
+                     common grid of global steps (`--num-points`) that spans the
+                     steps every run of that env covers; the title gives the
+                     steps and the number of seeds;
+  final_scores.md    per env and exp name: the steps the seeds ran, the number
+  final_scores.csv   of seeds, the final score (the mean return of the last
+                     `--last-n` episodes of each seed) and the AUC (area under
+                     the curve, a sample-efficiency score: the mean return over
+                     the steps that every run of the env covers), each as the
+                     mean over seeds with its 95% bootstrap CI;
+  final_scores_per_seed.md, .csv
+                     the same per seed, with its run folder;
   aggregate.md       median, IQM, mean and optimality gap across envs of the
   aggregate.csv      normalised final scores, (score - random) / (reference -
   aggregate.png      random) with the numbers of `--reference`, with 95%
@@ -31,6 +42,11 @@ Written to `--out` (an existing file there is only replaced with `--overwrite`):
                      with `--compare A B`: P(A > B), the chance that a run of
                      A beats a run of B on an env, averaged over the envs both
                      have (also in aggregate.md).
+A short summary (per env the final score and AUC of each exp name, the IQM,
+P(A > B)) goes to stdout.  What makes numbers less than they look is warned
+about on stderr and marked in the tables: a seed with fewer than `--last-n`
+episodes (its final score is the mean of all it has), a single seed (no CI:
+resampling one seed gives it back), runs of one env with different lengths.
 
 All bootstrap CIs come from `rliable.library.get_interval_estimates`
 (percentile method, `--reps` resamples, seeded by `--seed`).
@@ -429,7 +445,12 @@ def parse_args(argv: list[str]):
     p.add_argument("--last-n", type=int, default=20, help="episodes per seed in the final score")
     p.add_argument("--num-points", type=int, default=100, help="points of the learning-curve step grid")
     p.add_argument("--smooth", type=int, default=1, help="plot each seed's trailing mean over this many episodes")
-    p.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE, help="CSV of random and reference scores")
+    p.add_argument(
+        "--reference",
+        type=Path,
+        default=DEFAULT_REFERENCE,
+        help="CSV of random and reference scores (default: benchmark/reference_scores.csv)",
+    )
     p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="probability that exp A improves on exp B")
     p.add_argument("--exp-names", nargs="+", help="only these exp names, in this order (default: all)")
     p.add_argument("--env-ids", nargs="+", help="only these env ids (default: all)")
