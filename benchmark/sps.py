@@ -26,10 +26,11 @@ The SPS of a run is
     (step of the last charts/SPS point - step of the first) / (wall time between them)
 
 i.e. env steps (with the updates that go with them) per second from the end
-of the first iteration to the end of the last.  Interpreter and torch start-up,
-env creation and the first iteration (warm-up, lazy initialisation) are left
-out without relying on how the script computes its own SPS value.  A run
-therefore needs at least two iterations; give it a larger
+of the first iteration (or of the first one the script logs SPS for) to the
+end of the last.  Interpreter and torch start-up, env creation and the first
+iteration (warm-up, lazy initialisation) are left out without relying on how
+the script computes its own SPS value.  A run therefore needs at least two
+logged iterations; give it a larger
 `--total-timesteps` if it has fewer.  Children get `--threads` BLAS/OpenMP
 threads (default 1).
 """
@@ -177,19 +178,20 @@ def measure(
     return results
 
 
-def format_table(results: dict[str, list[float]], env_id: str) -> str:
+def format_table(results: dict[str, list[float]], env_id: str, base: str | None = None) -> str:
+    """Markdown table of the median SPS of each command and its ratio to `base` (default: the first command)."""
     labels = list(results)
+    base = base or labels[0]
     medians = {k: statistics.median(v) for k, v in results.items()}
-    base = medians[labels[0]]
     lines = [
-        f"| command ({env_id}) | median SPS | ratio to first | median ratio within a repeat | SPS per repeat |",
+        f"| command ({env_id}) | median SPS | ratio to `{base}` | median ratio within a repeat | SPS per repeat |",
         "|---|---:|---:|---:|---|",
     ]
     for k in labels:
         runs = ", ".join(f"{x:.0f}" for x in results[k])
         # the two runs of one repeat ran minutes apart at most, so their ratio is steadier on a noisy machine
-        paired = statistics.median(x / y for x, y in zip(results[k], results[labels[0]]))
-        lines.append(f"| `{k}` | {medians[k]:.0f} | {medians[k] / base:.2f} | {paired:.2f} | {runs} |")
+        paired = statistics.median(x / y for x, y in zip(results[k], results[base]))
+        lines.append(f"| `{k}` | {medians[k]:.0f} | {medians[k] / medians[base]:.2f} | {paired:.2f} | {runs} |")
     return "\n".join(lines) + "\n"
 
 
@@ -210,7 +212,7 @@ def check_common_args(args) -> None:
         raise UsageError("--threads must be 0 or more")
 
 
-def run_and_print(variants: list[Variant], args, extra: list[str]) -> int:
+def run_and_print(variants: list[Variant], args, extra: list[str], base: str | None = None) -> int:
     try:
         results = measure(
             variants,
@@ -225,7 +227,7 @@ def run_and_print(variants: list[Variant], args, extra: list[str]) -> int:
     except MeasureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(format_table(results, args.env_id), end="")
+    print(format_table(results, args.env_id, base), end="")
     threads = f"{args.threads} BLAS/OpenMP thread(s)" if args.threads else "default threads"
     print(
         f"\nSPS: env steps per second from the end of the first iteration to the end of the last"

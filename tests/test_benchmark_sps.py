@@ -11,7 +11,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-pytest.importorskip("tensorboard")
 from benchmark import sps, sps_vs_sb3  # noqa: E402
 
 # Logs charts/SPS every 250 steps with wall times `--dt` seconds apart, starting 100 s
@@ -115,16 +114,91 @@ def test_bad_input(standin: Path, capsys, monkeypatch):
 
 
 def test_sps_vs_sb3_variants():
-    if not sps_vs_sb3.VSOP.exists():
-        pytest.skip("vsop_continuous.py is not in the repository yet")
     variants = sps_vs_sb3.build_variants(["--num-envs 8 --async-envs --total-timesteps 163840"], with_sb3=True)
-    assert [v.label for v in variants] == ["vsop", "sb3_ppo", "vsop --num-envs 8 --async-envs --total-timesteps 163840"]
-    assert [v.script.name for v in variants] == ["vsop_continuous.py", "sb3_ppo.py", "vsop_continuous.py"]
+    assert [v.label for v in variants][-2:] == ["sb3_ppo", "vsop --num-envs 8 --async-envs --total-timesteps 163840"]
+    assert variants[0].label == "vsop" and variants[0].script.name == "vsop_continuous.py"
+    assert variants[-1].script.name == "vsop_continuous.py"
     one_thread = ("--no-cuda", "--torch-threads", "1")
-    assert variants[0].args == one_thread and variants[1].args == one_thread
-    assert variants[2].args == one_thread + ("--num-envs", "8", "--async-envs", "--total-timesteps", "163840")
+    assert all(v.args == one_thread for v in variants[:-1])
+    assert variants[-1].args == one_thread + ("--num-envs", "8", "--async-envs", "--total-timesteps", "163840")
     assert sps_vs_sb3.build_variants([], with_sb3=False, threads=0)[0].args == ("--no-cuda",)
     # The variant's own budget wins over the shared one.
-    assert sps.has_flag(variants[2].args, "--total-timesteps") and not sps.has_flag(
+    assert sps.has_flag(variants[-1].args, "--total-timesteps") and not sps.has_flag(
         variants[0].args, "--total-timesteps"
     )
+
+
+def test_family_scripts_are_those_that_exist(tmp_path: Path):
+    assert sps_vs_sb3.family_scripts(tmp_path) == []
+    for name in ("rmpg_continuous.py", "vsop_continuous.py", "ppo_continuous.py", "other.py"):
+        (tmp_path / name).write_text("")
+    assert [p.name for p in sps_vs_sb3.family_scripts(tmp_path)] == [
+        "vsop_continuous.py",
+        "ppo_continuous.py",
+        "rmpg_continuous.py",
+    ]
+    # The repository has vsop_continuous.py at least, and every script of the family there is timed.
+    assert [v.label for v in sps_vs_sb3.build_variants([], with_sb3=False)] == [
+        sps_vs_sb3.label_of(p) for p in sps_vs_sb3.family_scripts()
+    ]
+
+
+# A family member that logs charts/SPS at 250-step points `DT[its file name]` seconds apart,
+# takes the scripts' --no-cuda and --torch-threads, and notes its turn in order.txt beside it.
+FAMILY_STANDIN = textwrap.dedent(
+    """
+    import argparse, os, time
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.compat.proto.summary_pb2 import Summary
+    from tensorboard.summary.writer.event_file_writer import EventFileWriter
+    DT = {"vsop_continuous.py": 0.25, "ppo_continuous.py": 0.5, "sb3_ppo.py": 1.0}
+    p = argparse.ArgumentParser()
+    for flag in ("--env-id", "--exp-name"):
+        p.add_argument(flag)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--total-timesteps", type=int)
+    p.add_argument("--torch-threads", type=int)
+    p.add_argument("--no-cuda", action="store_true")
+    a = p.parse_args()
+    me = os.path.basename(__file__)
+    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "order.txt"), "a") as f:
+        f.write(f"{me} {a.torch_threads} {a.no_cuda}\\n")
+    w = EventFileWriter(f"runs/{a.env_id}__{a.exp_name}__{a.seed}__{int(time.time())}")
+    for i, step in enumerate(range(250, a.total_timesteps + 1, 250)):
+        value = Summary.Value(tag="charts/SPS", simple_value=1.0)
+        w.add_event(Event(wall_time=1000.0 + i * DT[me], step=step, summary=Summary(value=[value])))
+    w.close()
+    """
+)
+
+
+def test_sps_vs_sb3_times_the_family_against_sb3(tmp_path: Path, monkeypatch, capsys):
+    for name in ("vsop_continuous.py", "ppo_continuous.py", "sb3_ppo.py"):
+        (tmp_path / name).write_text(FAMILY_STANDIN)
+    monkeypatch.setattr(sps_vs_sb3, "ROOT", tmp_path)
+    monkeypatch.setattr(sps_vs_sb3, "VSOP", tmp_path / "vsop_continuous.py")
+    monkeypatch.setattr(sps_vs_sb3, "SB3_PPO", tmp_path / "sb3_ppo.py")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")  # script names are looked up at the (stand-in) repository root
+    rc = sps_vs_sb3.main(["--env-id", "Toy-v0", "--repeats", "2", "--total-timesteps", "1000"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    # 750 steps over 3 * DT seconds, and each one's ratio to SB3.
+    assert "| command (Toy-v0) | median SPS | ratio to `sb3_ppo` |" in out
+    assert "| `vsop` | 1000 | 4.00 | 4.00 | 1000, 1000 |" in out
+    assert "| `ppo` | 500 | 2.00 | 2.00 | 500, 500 |" in out
+    assert "| `sb3_ppo` | 250 | 1.00 | 1.00 | 250, 250 |" in out
+    turns = (tmp_path / "order.txt").read_text().split("\n")[:-1]
+    assert turns == ["vsop_continuous.py 1 True", "ppo_continuous.py 1 True", "sb3_ppo.py 1 True"] * 2  # interleaved
+
+    # --scripts picks some, by name at the root or by path; without SB3 the first is the base.
+    (tmp_path / "order.txt").unlink()
+    argv = ["--env-id", "Toy-v0", "--repeats", "1", "--total-timesteps", "1000", "--no-sb3"]
+    assert sps_vs_sb3.main([*argv, "--scripts", "ppo_continuous.py", str(tmp_path / "vsop_continuous.py")]) == 0
+    out = capsys.readouterr().out
+    assert "ratio to `ppo`" in out and "| `vsop` | 1000 | 2.00 | 2.00 | 1000 |" in out
+    assert sps_vs_sb3.main([*argv, "--scripts", "nope_continuous.py"]) == 2
+    assert capsys.readouterr().err == "error: script not found: nope_continuous.py\n"
+    monkeypatch.setattr(sps_vs_sb3, "ROOT", tmp_path / "empty")
+    assert sps_vs_sb3.main(argv) == 2
+    assert "name scripts with --scripts" in capsys.readouterr().err
