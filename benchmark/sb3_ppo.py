@@ -4,11 +4,13 @@ Usage (needs the `sb3` extra):
     uv run --extra sb3 python benchmark/sb3_ppo.py --env-id Hopper-v4 --seed 1 --total-timesteps 1000000
 
 It follows the same contract as the training scripts at the repository root,
-so run.py, report.py and sps.py take it as it is: it writes
+so run.py, report.py and sps.py take it as it is: it names its run folder on
+stdout (`... run folder runs/NAME ...`), writes
 `runs/{env_id}__{exp_name}__{seed}__{unix_time}/` with `charts/episodic_return`
 and `charts/episodic_length` (one point per finished episode, at its global
 step) and `charts/SPS` (at the end of every iteration), and prints
-`global_step=N, episodic_return=R` lines.
+`global_step=N, episodic_return=R` lines.  It has no checkpoints: stopped, it
+starts afresh when run.py starts it again.
 
 The hyperparameters are CleanRL's PPO defaults for MuJoCo: 1 env, 2048 steps per
 rollout, minibatches of 64, 10 epochs, separate 64x64 tanh networks for policy
@@ -66,6 +68,9 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.torch_threads)
 
     run_dir = Path("runs") / f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    # the line run.py reads to learn the run folder
+    steps = f"{args.total_timesteps:,}"
+    print(f"sb3_ppo.py: {args.env_id} for {steps} steps | exp_name {args.exp_name} | run folder {run_dir}", flush=True)
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
