@@ -473,10 +473,15 @@ class Progress:
 
 
 class StopRequest:
-    """SIGINT and SIGTERM while the grid runs: the first asks the runs to stop, the second to stop at once."""
+    """SIGINT and SIGTERM while the grid runs: the first asks the runs to stop, the second to stop at once.
+
+    A second signal within a second of the first is the same request delivered twice (Ctrl-C reaches
+    run.py from the terminal and again from a launcher such as `uv run` that forwards it).
+    """
 
     def __init__(self):
         self.level = 0
+        self._first = None
         self._previous = {}
 
     def __enter__(self):
@@ -489,7 +494,11 @@ class StopRequest:
             signal.signal(sig, handler)
 
     def _handle(self, signum, frame):
-        self.level = min(self.level + 1, 2)
+        if self._first is None:
+            self._first = time.monotonic()
+        elif time.monotonic() - self._first < 1.0 or self.level == 2:
+            return
+        self.level += 1
         what = (
             "asking the runs to save a checkpoint and stop (again to stop them at once)"
             if self.level == 1

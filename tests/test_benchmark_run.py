@@ -316,6 +316,24 @@ def test_run_that_ignores_the_stop_is_killed_and_restarted(grid_dir: Path):
     assert "1 to run (0 of them continued from a checkpoint)" in dry.stdout and "--resume" not in dry.stdout
 
 
+def test_second_signal_stops_runs_at_once(grid_dir: Path):
+    (grid_dir / "long.toml").write_text("sleep = 5\n")  # an iteration outlasts the test
+    args = [*grid("long.toml", seeds=("1",)), "--", "--total-timesteps", "1000"]
+    proc = start_tool(*args, cwd=grid_dir)
+    wait_for(lambda: any(r["status"] == "started" for r in ledger(grid_dir)))
+    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGINT)  # the same Ctrl-C delivered twice: one request
+    time.sleep(1.5)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    assert err.count("SIGINT: asking the runs to save a checkpoint and stop") == 1
+    assert err.count("SIGINT: asking the runs to stop at once") == 1
+    (record,) = ends(grid_dir)
+    assert (record["status"], record["returncode"], record["resumable"]) == ("interrupted", 130, False)
+
+
 def test_bad_input_is_one_line_and_exit_2(grid_dir: Path):
     cases = {
         ("--scripts", "missing.py", "--env-ids", "Toy-v0"): "error: script not found: missing.py",
