@@ -1,4 +1,9 @@
-"""End-to-end runs of vsop_continuous.py on real environments: logs, bad input, divergence, resume, eval."""
+"""End-to-end runs of the continuous scripts on real environments: logs, bad input, divergence, resume, eval.
+
+What every script does its own way (its tags, its flags, its loss under NaNs, its checkpoints) runs for every
+script of the family; the plumbing they share byte for byte (tests/test_script_family.py) runs once, on
+vsop_continuous.py.
+"""
 
 import random
 import signal
@@ -13,6 +18,12 @@ import torch
 from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars, script_env
 
 vsop = load_script("vsop_continuous")
+SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
+# tags a script logs beyond every script's LOGGED
+OWN_TAGS = {
+    "ppo_continuous": {"losses/old_approx_kl", "losses/clipfrac"},
+    "vsppo_continuous": {"losses/old_approx_kl", "losses/clipfrac"},
+}
 SHORT = [
     "--no-compile",
     "--num-steps",
@@ -43,36 +54,36 @@ def assert_clean_exit(result, code):
 
 
 @pytest.mark.parametrize(
-    "env_id, num_envs, extra",
-    [
-        ("Hopper-v4", 1, ["--compile"]),
-        ("Hopper-v5", 2, ["--num-envs", "2", "--async-envs"]),
-    ],
+    "script, env_id, num_envs, extra",
+    [(script, "Hopper-v4", 1, ["--compile"]) for script in SCRIPTS]
+    + [("vsop_continuous", "Hopper-v5", 2, ["--num-envs", "2", "--async-envs"])],
 )
-def test_two_iterations_write_every_tag(tmp_path, env_id, num_envs, extra):
+def test_two_iterations_write_every_tag(tmp_path, script, env_id, num_envs, extra):
     steps = 512 * num_envs
-    result = run_script(
-        "vsop_continuous", "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra, cwd=tmp_path
-    )
+    result = run_script(script, "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra, cwd=tmp_path)
     assert_clean_exit(result, 0)
     (run_dir,) = run_dirs(tmp_path)
-    assert run_dir.name.startswith(f"{env_id}__vsop_continuous__1__")
+    assert run_dir.name.startswith(f"{env_id}__{script}__1__")
     logged = scalars(run_dir)
-    assert LOGGED <= set(logged)
+    assert LOGGED | OWN_TAGS.get(script, set()) <= set(logged)
     assert [step for step, _ in logged["charts/learning_rate"]] == [steps // 2, steps]
     # SPS is measured from the end of the first iteration, which includes compilation
     assert [step for step, _ in logged["charts/SPS"]] == [steps]
     # a quiet start: one summary line, none of Gymnasium's v4 or MuJoCo's settotalmass notices
     compiled = "on" if "--compile" in extra else "off"
     assert result.stdout.splitlines()[0] == (
-        f"vsop_continuous.py: {env_id} for {steps:,} steps | exp_name vsop_continuous | config none | "
+        f"{script}.py: {env_id} for {steps:,} steps | exp_name {script} | config none | "
         f"run folder runs/{run_dir.name} | device cpu | compile {compiled}"
     )
     assert "out of date" not in result.stderr and "settotalmass" not in result.stderr + result.stdout
     returns = logged["charts/episodic_return"]
     assert len(returns) == result.stdout.count("episodic_return=") > 0
     assert all(0 < step <= steps for step, _ in returns)
-    assert {"histograms/advantages", "histograms/relu_advantages"} <= set(histogram_tags(run_dir))
+    histograms = {f"histograms/{name}" for name in load_script(script).advantage_histograms(FAKE_BATCH)}
+    assert histograms == set(histogram_tags(run_dir)) and "histograms/advantages" in histograms
+
+
+FAKE_BATCH = vsop.Batch(*[None] * 8, values=np.zeros(2), advantages=np.zeros(2))
 
 
 BAD_INPUTS = [
@@ -100,16 +111,40 @@ BAD_INPUTS = [
 ]
 
 
-@pytest.mark.parametrize("flags, message", BAD_INPUTS, ids=[" ".join(f) for f, _ in BAD_INPUTS])
-def test_bad_input_is_one_line_and_exit_code_2(tmp_path, flags, message):
+# the cases that depend on the script: its name in messages, its checkpoints, its own flags
+OWN_BAD_INPUTS = {
+    "ppo_continuous": [
+        (["--resume", "other.pt"], "--resume other.pt: a checkpoint of vsop_continuous, not of ppo_continuous"),
+        (["--target-kl", "0"], "--target-kl must be positive, got 0.0"),
+        (["--dropout-rate", "0.1"], "Unrecognized options: --dropout-rate"),
+    ],
+    "vsppo_continuous": [
+        (["--resume", "other.pt"], "--resume other.pt: a checkpoint of vsop_continuous, not of vsppo_continuous"),
+        (["--clip-coef", "0"], "--clip-coef must be positive, got 0.0"),
+        (["--dropout-rate", "1.0"], "--dropout-rate must be in [0, 1), got 1.0"),
+    ],
+}
+CASES = [("vsop_continuous", flags, message) for flags, message in BAD_INPUTS] + [
+    (script, flags, message) for script, cases in OWN_BAD_INPUTS.items() for flags, message in cases
+]
+
+
+@pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{s} {' '.join(f)}" for s, f, _ in CASES])
+def test_bad_input_is_one_line_and_exit_code_2(tmp_path, script, flags, message):
     (tmp_path / "bad.toml").write_text("num_steps = = 3\n")
     (tmp_path / "typo.toml").write_text("learnig_rate = 1e-3\n")
     (tmp_path / "wrongtype.toml").write_text('num_steps = "2048"\n')
-    torch.save({"script": "ppo_continuous"}, tmp_path / "other.pt")
-    result = run_script("vsop_continuous", "--env-id", "Hopper-v4", *flags, "--no-cuda", cwd=tmp_path)
-    assert_clean_exit(result, 2)
-    (line,) = result.stderr.splitlines()  # one line, and nothing else on stderr
-    assert line.startswith("vsop_continuous.py: error: ") and message in line
+    torch.save(
+        {"script": "ppo_continuous" if script == "vsop_continuous" else "vsop_continuous"}, tmp_path / "other.pt"
+    )
+    result = run_script(script, "--env-id", "Hopper-v4", *flags, "--no-cuda", cwd=tmp_path)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.splitlines()
+    if "Unrecognized options" in message:  # tyro's own report of a flag the script does not have
+        assert any(message in line for line in lines) and "Traceback" not in result.stderr
+        return
+    (line,) = lines  # one line, and nothing else on stderr
+    assert line.startswith(f"{script}.py: error: ") and message in line
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
@@ -130,14 +165,15 @@ def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
     assert "warning: CUDA is not available; running on the CPU" in result.stderr
 
 
-def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path):
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, script):
     result = run_script(
-        "vsop_continuous", "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024", *SHORT, cwd=tmp_path
+        script, "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024", *SHORT, cwd=tmp_path
     )
     assert_clean_exit(result, 3)
     (run_dir,) = run_dirs(tmp_path)
     assert (
-        f"vsop_continuous.py: error: non-finite loss at iteration 1; the last finite state is saved to "
+        f"{script}.py: error: non-finite loss at iteration 1; the last finite state is saved to "
         f"runs/{run_dir.name}/checkpoint.pt"
     ) in result.stderr.splitlines()
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
@@ -145,10 +181,12 @@ def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path):
     assert all(torch.isfinite(v).all() for v in state["agent"].values())
 
 
-def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, script):
+    module = load_script(script)
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "vsop_continuous.py"), *flags],
+        [sys.executable, str(ROOT / f"{script}.py"), *flags],
         cwd=tmp_path,
         env=script_env(),
         stdout=subprocess.PIPE,
@@ -160,19 +198,19 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == vsop.EXIT_STOPPED == 75, err  # stopped early, resumable: not "finished"
+    assert proc.returncode == module.EXIT_STOPPED == 75, err  # stopped early, resumable: not "finished"
     (run_dir,) = run_dirs(tmp_path)
     assert "SIGTERM: stopping after this iteration" in err and f"continue with --resume runs/{run_dir.name}" in out
     stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert 1 <= stopped["iteration"] < 12
 
     # the state right after loading equals the checkpoint's
-    args = vsop.dataclasses.replace(vsop.Args(**{**stopped["args"], "progress": False}))
-    envs = vsop.make_envs(args, args.num_envs)
-    agent = vsop.Agent(11, 3, args)
-    optimizer = vsop.make_optimizer(agent, args)
+    args = module.dataclasses.replace(module.Args(**{**stopped["args"], "progress": False}))
+    envs = module.make_envs(args, args.num_envs)
+    agent = module.Agent(11, 3, args)
+    optimizer = module.make_optimizer(agent, args)
     random.seed(123), np.random.seed(123), torch.manual_seed(123)  # states that differ from the checkpoint's
-    vsop.restore_checkpoint(stopped, agent, optimizer, envs)
+    module.restore_checkpoint(stopped, agent, optimizer, envs)
     assert random.getstate() == stopped["rng"]["python"]
     numpy_state = np.random.get_state()
     assert numpy_state[0] == stopped["rng"]["numpy"][0] and np.array_equal(numpy_state[1], stopped["rng"]["numpy"][1])
@@ -186,23 +224,24 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path):
     assert optimizer.state_dict()["state"][0]["step"] == stopped["optimizer"]["state"][0]["step"]
     envs.close()
 
-    resumed = run_script("vsop_continuous", "--resume", f"runs/{run_dir.name}", "--no-progress", cwd=tmp_path)
+    resumed = run_script(script, "--resume", f"runs/{run_dir.name}", "--no-progress", cwd=tmp_path)
     assert_clean_exit(resumed, 0)
     assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in resumed.stdout
     assert run_dirs(tmp_path) == [run_dir]
     steps = [step for step, _ in scalars(run_dir)["charts/learning_rate"]]
     assert steps == list(range(256, 256 * 13, 256))  # monotonic, each iteration once, ending at total_timesteps
 
-    again = run_script("vsop_continuous", "--resume", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
+    again = run_script(script, "--resume", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
     assert_clean_exit(again, 0)
     assert "already finished at global_step=3072; nothing to do" in again.stdout
 
 
-def test_same_seed_same_returns_and_parameters(tmp_path):
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_same_seed_same_returns_and_parameters(tmp_path, script):
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", "768", "--save-model", *SHORT]
     for name in ("a", "b"):
         (tmp_path / name).mkdir()
-        assert_clean_exit(run_script("vsop_continuous", *flags, cwd=tmp_path / name), 0)
+        assert_clean_exit(run_script(script, *flags, cwd=tmp_path / name), 0)
     (a,), (b,) = run_dirs(tmp_path / "a"), run_dirs(tmp_path / "b")
     returns_a, returns_b = scalars(a)["charts/episodic_return"], scalars(b)["charts/episodic_return"]
     assert len(returns_a) > 5 and returns_a == returns_b
@@ -210,7 +249,7 @@ def test_same_seed_same_returns_and_parameters(tmp_path):
     assert all(torch.equal(model_a["agent"][k], model_b["agent"][k]) for k in model_a["agent"])
     other_seed = tmp_path / "c"
     other_seed.mkdir()
-    assert_clean_exit(run_script("vsop_continuous", *flags, "--seed", "2", cwd=other_seed), 0)
+    assert_clean_exit(run_script(script, *flags, "--seed", "2", cwd=other_seed), 0)
     assert scalars(run_dirs(other_seed)[0])["charts/episodic_return"] != returns_a
 
 

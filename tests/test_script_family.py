@@ -7,11 +7,12 @@ new script of a family is covered without editing this test.
 """
 
 import ast
+import dataclasses
 from pathlib import Path
 
 import pytest
 
-from tests.harness import ROOT
+from tests.harness import ROOT, load_script
 
 FAMILIES = {"continuous": sorted(ROOT.glob("*_continuous.py")), "procgen": sorted(ROOT.glob("*_procgen.py"))}
 
@@ -111,3 +112,14 @@ def test_the_comparison_finds_a_changed_line(tmp_path):
     assert differences([template, renamed, copy]) == [
         "new_run_name differs: vsop_continuous.py, renamed_continuous.py | copy_continuous.py"
     ]
+
+
+@pytest.mark.parametrize("path", FAMILIES["continuous"], ids=lambda p: p.stem)
+def test_each_script_s_config_holds_its_defaults(path):
+    """configs/mujoco/{algo}.toml and the script's defaults are both the paper's column: they must agree."""
+    script = load_script(path.stem)
+    config = ROOT / "configs" / "mujoco" / f"{path.stem.removesuffix('_continuous')}.toml"
+    values = script.load_config(str(config))
+    defaults = script.Args()
+    assert {key: getattr(defaults, key) for key in values} == values
+    script.validate_args(dataclasses.replace(defaults, **values))
