@@ -308,8 +308,9 @@ def record_run_dir(record: dict, ledger_dir: Path) -> Path | None:
     return ledger_dir / run_dir
 
 
-def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[int, float, float]]]:
-    """All points of the given scalar tags in a run folder: {tag: [(step, wall_time, value), ...]}.
+def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> tuple[dict[str, list[tuple[int, float, float]]], int]:
+    """All points of the given scalar tags in a run folder, {tag: [(step, wall_time, value), ...]}, and the
+    last training step it logged any scalar at (evaluation tags, `eval/...`, left out).
 
     The folder is read as one: its event files in the order they were written,
     by one accumulator, so that the purge step a resumed run writes (tensorboard
@@ -323,11 +324,17 @@ def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[i
     # size_guidance 0 keeps every point instead of tensorboard's default reservoir sample.
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
-    available = set(acc.Tags().get("scalars", []))
+    available = acc.Tags().get("scalars", [])
     for tag in tags:
         if tag in available:
             out[tag] = sorted(((e.step, e.wall_time, float(e.value)) for e in acc.Scalars(tag)), key=lambda p: p[:2])
-    return out
+    last = max((e.step for tag in available if not tag.startswith("eval/") for e in acc.Scalars(tag)), default=0)
+    return out, int(last)
+
+
+def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[int, float, float]]]:
+    """read_scalars without the last step."""
+    return read_scalars(run_dir, tags)[0]
 
 
 def safe_filename(text: str) -> str:

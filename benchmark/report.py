@@ -12,11 +12,12 @@ that collects ad-hoc runs too.  A run folder is named
 of one training run, read as one (a resumed run's files together, with what
 its purge step hides left out); its `charts/episodic_return` scalars (one
 point per finished episode, at its global step) are what this tool reads, and
-its last `charts/SPS` step is how long it ran.  Folders that are malformed (a
-name that does not parse, unreadable or empty event files, no episodic
-returns) are skipped with a warning naming them, and so are runs that run.py's
-ledger says failed, were stopped early or have not ended.  When the same env,
-exp name and seed appear more than once, the newest run is used.
+the last step it logged any scalar at (evaluations aside) is how long it ran.
+Folders that are malformed (a name that does not parse, unreadable or empty
+event files, no episodic returns) are skipped with a warning naming them, and
+so are runs that run.py's ledger says failed, were stopped early or have not
+ended.  When the same env, exp name and seed appear more than once, the newest
+run is used.
 
 Written to `--out` (an existing file there is only replaced with `--overwrite`):
   curves_{env}.png   per env, the mean episodic return over seeds with a 95%
@@ -70,15 +71,14 @@ from benchmark.common import (
     LEDGER_NAME,
     LOG_DIR_NAME,
     RETURN_TAG,
-    SPS_TAG,
     ArgumentParser,
     RunName,
     UsageError,
     exit_on_usage_error,
     has_event_files,
     ledger_records,
-    load_scalars,
     parse_run_name,
+    read_scalars,
     record_run_dir,
     refuse_overwrite,
     safe_filename,
@@ -95,7 +95,7 @@ class RunData:
     path: Path
     steps: np.ndarray  # global step of each finished episode, ascending
     returns: np.ndarray  # its episodic return
-    last_step: int = 0  # the last global step the run logged
+    last_step: int = 0  # the last global step the run logged a scalar at: how long it ran
 
 
 # ----------------------------------------------------------------------------- loading
@@ -128,7 +128,7 @@ def _ledger_verdicts(folder: Path) -> dict[Path, str]:
 
 def load_run(path: Path, name: RunName, tag: str) -> RunData | None:
     try:
-        scalars = load_scalars(path, (tag, SPS_TAG))
+        scalars, last_step = read_scalars(path, (tag,))
     except Exception as e:  # a truncated or foreign file; tensorboard raises many kinds
         warn(f"skipping {path}: cannot read its event files ({type(e).__name__}: {e})")
         return None
@@ -138,8 +138,6 @@ def load_run(path: Path, name: RunName, tag: str) -> RunData | None:
         return None
     steps = np.array([p[0] for p in points], dtype=np.float64)
     values = np.array([p[2] for p in points], dtype=np.float64)
-    # The run's length: its last iteration (charts/SPS), or its last episode where it logs no SPS.
-    last_step = int(max([p[0] for p in points] + [p[0] for p in scalars[SPS_TAG]]))
     if not np.all(np.isfinite(values)):
         warn(f"{path}: dropping {int(np.sum(~np.isfinite(values)))} non-finite returns")
         keep = np.isfinite(values)
@@ -341,17 +339,15 @@ def fmt_estimate(point: float, ci: tuple[float, float] | None, digits: int, no_c
 
 
 def fmt_steps(lo: float, hi: float | None = None) -> str:
-    """3000000 -> 3M, 200000 -> 200k, 200704 -> 200,704; a range where lo and hi differ."""
-
-    def one(x: float) -> str:
-        x = int(round(x))
-        if x >= 1_000_000 and x % 100_000 == 0:
-            return f"{x / 1_000_000:g}M"
-        if x >= 1_000 and x % 100 == 0:
-            return f"{x / 1_000:g}k"
-        return f"{x:,}"
-
-    return one(lo) if hi is None or int(hi) == int(lo) else f"{one(lo)}-{one(hi)}"
+    """3000000 -> 3M, 200000 -> 200k, 200704 -> 200,704; `lo-hi` where they differ, both in one style."""
+    values = [int(round(lo))] + ([int(round(hi))] if hi is not None and int(round(hi)) != int(round(lo)) else [])
+    if all(x >= 1_000_000 and x % 100_000 == 0 for x in values):
+        shown = [f"{x / 1_000_000:g}M" for x in values]
+    elif all(x >= 1_000 and x % 100 == 0 for x in values):
+        shown = [f"{x / 1_000:g}k" for x in values]
+    else:
+        shown = [f"{x:,}" for x in values]
+    return "-".join(shown)
 
 
 def fmt_count(lo: int, hi: int, what: str) -> str:

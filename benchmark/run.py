@@ -550,6 +550,7 @@ class LocalPool:
             while pending and len(running) < self.workers and not stop.level:
                 job = pending.pop(0)
                 job.started = time.time()
+                job.log = log_path_for(job.log.parent, job.run)
                 running.append(job)
                 hooks.started(job)
                 threading.Thread(target=work, args=(job,), daemon=True).start()
@@ -598,6 +599,7 @@ class RayPool:
                 while pending and not stop.level and room:
                     job = pending.pop(0)
                     job.started = time.time()
+                    job.log = log_path_for(job.log.parent, job.run)
                     options = dict(num_cpus=job.run.cpus(threads), num_gpus=self.gpus, runtime_env=self.runtime_env)
                     ref = self.remote.options(**options).remote(
                         job.command, str(cwd), str(job.log), ident_of(job), self.flag, stop_timeout,
@@ -771,7 +773,7 @@ def main(argv: list[str] | None = None) -> int:
     ledger = Ledger(ledger_path, cwd)
     progress = Progress(len(todo))
     hooks = Hooks(ledger, progress, cwd, runs_dir)
-    jobs = [Job(run, commands[run], log_path_for(log_dir, run), resume[run]) for run in todo]
+    jobs = [Job(run, commands[run], log_dir / "pending.log", resume[run]) for run in todo]  # named at start
 
     if args.ray_address:
         env_vars = child_env(args.threads, base={})  # only the overrides travel to the workers
@@ -811,7 +813,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if stopped:
         return RESUMABLE_EXIT
-    print(f"all {len(todo)} runs finished ({elapsed}); run folders in {runs_dir}")
+    done_before = f", {len(finished)} of them before this start" if finished else ""
+    print(f"all {len(grid)} runs of the grid finished{done_before} ({elapsed}); run folders in {runs_dir}")
     return 0
 
 

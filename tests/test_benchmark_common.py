@@ -28,6 +28,11 @@ def test_resumed_run_is_read_as_one(tmp_path: Path):
     # The purge applies to every tag, also one the resumed run did not log again.
     assert [p[0] for p in points["charts/episodic_return"]] == [1, 2, 3, 4, 5]
     assert points["losses/none"] == []
+    # How long the run ran: the last step of any scalar, whichever tag logged it, evaluations aside.
+    with SummaryWriter(str(run), purge_step=11) as w:
+        w.add_scalar("charts/learning_rate", 0.1, 12)
+        w.add_scalar("eval/episodic_return", 5.0, 99)
+    assert common.read_scalars(run, ("charts/SPS",))[1] == 12
 
 
 def test_normalised_args():
