@@ -350,6 +350,10 @@ def fmt_steps(lo: float, hi: float | None = None) -> str:
     return "-".join(shown)
 
 
+def plural(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"
+
+
 def fmt_count(lo: int, hi: int, what: str) -> str:
     return f"{lo} {what}{'s' if hi != 1 else ''}" if lo == hi else f"{lo}-{hi} {what}s"
 
@@ -715,8 +719,8 @@ def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args
     plt.close(ax.figure)
     text = f"P({a} > {b}) = {fmt_estimate(p, None if one else (lo, hi), 3, 'one seed each, no CI')}"
     how = "" if one else f", 95% stratified-bootstrap CI ({args.poi_reps} resamples)"
-    md = f"\n## Probability of improvement\n\n{text} over {len(shared)} envs ({', '.join(shared)}){how}.\n"
-    return md, f"{text} over {len(shared)} envs"
+    md = f"\n## Probability of improvement\n\n{text} over {plural(len(shared), 'env')} ({', '.join(shared)}){how}.\n"
+    return md, f"{text} over {plural(len(shared), 'env')}"
 
 
 def print_summary(
@@ -769,7 +773,7 @@ def main(argv: list[str] | None = None) -> int:
         if not shared:
             raise UsageError(f"--compare: {a} and {b} share no env")
     num_runs = sum(len(runs) for by_exp in data.values() for runs in by_exp.values())
-    print(f"found {num_runs} runs: {len(envs)} envs, exp names {', '.join(exps)}")
+    print(f"found {plural(num_runs, 'run')}: {plural(len(envs), 'env')}, exp names {', '.join(exps)}")
 
     out: Path = args.out
     names = ["curves.csv", "final_scores.md", "final_scores.csv", "final_scores_per_seed.md"]
@@ -791,7 +795,7 @@ def main(argv: list[str] | None = None) -> int:
         md += more
     (out / "aggregate.md").write_text(md)
     print_summary(scores, exps, aggregate, improvement)
-    print(f"wrote {len(envs)} learning-curve figures and the tables to {out}")
+    print(f"wrote {plural(len(envs), 'learning-curve figure')} and the tables to {out}")
     return 0
 
 

@@ -334,8 +334,8 @@ def test_thin_data_is_flagged(thin_report):
     assert "† some seed has fewer than 10 episodes" in md and "‡ Toy-v0: its runs have different lengths" in md
     agg = (out / "aggregate.md").read_text()
     assert "| solo | 1 | 0.040 (1 seed, no CI) |" in agg
-    assert "P(solo > other) = 0.000 (one seed each, no CI)" in agg
-    assert "P(solo > other) = 0.000 (one seed each, no CI) over 1 envs" in stdout
+    assert "P(solo > other) = 0.000 (one seed each, no CI) over 1 env (Toy-v0)." in agg
+    assert "P(solo > other) = 0.000 (one seed each, no CI) over 1 env" in stdout
     assert "  solo   final 4.0 (1 seed, no CI)" in stdout
 
 
