@@ -193,15 +193,6 @@ class Dimension:
         """The name of the Optuna parameter: the exponent for 2^x dimensions."""
         return f"log2_{self.name}" if self.kind == "pow2" else self.name
 
-    def distribution(self):
-        from optuna.distributions import FloatDistribution, IntDistribution
-
-        if self.kind in ("pow2", "int"):
-            return IntDistribution(int(self.low), int(self.high))
-        if self.kind == "log":
-            return FloatDistribution(self.low, self.high, log=True)
-        return FloatDistribution(self.low, self.high, step=self.step)
-
     def value(self, raw):
         """The hyperparameter for the Optuna parameter's value `raw`."""
         if self.kind == "pow2":

@@ -128,7 +128,7 @@ def by_state(study, state: str) -> list:
 FAST = ["--num-envs", "1", "--num-steps", "100"]
 
 
-def tune_cmd(standin: Path, tmp: Path, name: str, *more: str) -> list[str]:
+def tune_cmd(standin: Path, tmp: Path, name: str, *more: str, url: str | None = None) -> list[str]:
     return [
         "--script",
         str(standin),
@@ -137,7 +137,7 @@ def tune_cmd(standin: Path, tmp: Path, name: str, *more: str) -> list[str]:
         "--seeds",
         "1",
         "--storage",
-        storage(tmp),
+        url or storage(tmp),
         "--study-name",
         name,
         "--cwd",
@@ -352,8 +352,9 @@ def test_crashed_trial_is_failed_with_its_log_and_the_study_goes_on(standin: Pat
 def test_median_pruning_stops_a_worse_trial(standin: Path, tmp_path: Path):
     more = ["--trials", "2", "--prune", "--prune-startup", "1", "--prune-warmup", "0", "--poll", "0.05"]
     extra = ["--", *FAST, "--total-timesteps", "2000", "--sleep", "0.05", "--good-on", "trial0"]
-    assert tune.main(tune_cmd(standin, tmp_path, "prune", *more, *extra)) == 0
-    study = load(tmp_path, "prune")
+    journal = tmp_path / "journal" / "study.log"  # Optuna's journal file, as on a shared file system
+    assert tune.main(tune_cmd(standin, tmp_path, "prune", *more, *extra, url=f"journal:{journal}")) == 0
+    study = optuna.load_study(study_name="prune", storage=tune.open_storage(f"journal:{journal}"))
     first, second = study.trials
     assert first.state.name == "COMPLETE" and first.value == 100.0
     assert set(first.intermediate_values) == {200 * k for k in range(1, 11)}
