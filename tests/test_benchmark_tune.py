@@ -274,6 +274,22 @@ def test_minibatch_repair_batch_checks_scores_and_toml():
     assert parsed == values and type(parsed["b"]) is float and type(parsed["a"]) is int
 
 
+def test_the_reason_of_a_failed_run_is_its_telling_line(tmp_path: Path):
+    log = tmp_path / "run.log"
+    tyro = ["\u256d\u2500 Unrecognized options \u2500\u2500\u256e", "\u2502 Unrecognized options: --nope \u2502"]
+    tyro += ["\u2502 For full helptext, run x.py --help \u2502", "\u2570\u2500\u2500\u256f"]
+    cases = {
+        "x.py: run folder runs/x\nx.py: error: bad --width\n": "x.py: error: bad --width",
+        "Traceback (most recent call last):\n  File x\nRuntimeError: boom\n": "RuntimeError: boom",
+        "\n".join(tyro): "Unrecognized options: --nope",
+        "step 1\nstep 2\n": "step 2",
+    }
+    for text, line in cases.items():
+        log.write_text(text)
+        assert tune.last_line(log) == line
+    assert tune.exit_reason(3, log) == "diverged (exit 3): step 2" and tune.exit_reason(-9, log).startswith("killed")
+
+
 # ----------------------------------------------------------------------------- bad input
 
 
