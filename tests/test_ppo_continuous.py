@@ -22,50 +22,29 @@ def make_args(script, **overrides):
     return dataclasses.replace(script.Args(progress=False, cuda=False), **overrides)
 
 
-def test_ppo_defaults_are_table_3_ppo_column():
-    a = ppo.Args()
-    assert (a.total_timesteps, a.num_envs, a.num_steps, a.learning_rate, a.anneal_lr, a.adam_eps) == (
-        3_000_000,
-        1,
-        2048,
-        3e-4,
-        True,
-        1e-5,
-    )
-    assert (a.gamma, a.gae_lambda, a.num_minibatches, a.update_epochs) == (0.99, 0.95, 32, 10)
-    assert (a.norm_adv, a.clip_coef, a.clip_vloss, a.ent_coef, a.vf_coef, a.max_grad_norm) == (
-        True,
-        0.2,
-        True,
-        0.0,
-        0.5,
-        0.5,
-    )
-    assert (a.norm_obs, a.norm_reward, a.width, a.activation, a.target_kl) == (True, True, 64, "tanh", None)
-    assert not hasattr(a, "dropout_rate") and not hasattr(a, "spectral_norm")
+# the paper's Table 3 columns, and what the scripts add to them (CleanRL's PPO flags)
+TABLE_3 = {
+    "ppo": {
+        **dict(total_timesteps=3_000_000, num_envs=1, num_steps=2048, learning_rate=3e-4, anneal_lr=True),
+        **dict(adam_eps=1e-5, gamma=0.99, gae_lambda=0.95, num_minibatches=32, update_epochs=10, norm_adv=True),
+        **dict(clip_coef=0.2, clip_vloss=True, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, norm_obs=True),
+        **dict(norm_reward=True, width=64, activation="tanh", target_kl=None),
+    },
+    "vsppo": {
+        **dict(total_timesteps=3_000_000, num_envs=1, num_steps=2048, learning_rate=2.5e-4, anneal_lr=True),
+        **dict(adam_eps=1e-8, gamma=0.99, gae_lambda=0.89, num_minibatches=64, update_epochs=9, norm_adv=False),
+        **dict(clip_coef=0.2, clip_vloss=False, ent_coef=0.0, vf_coef=0.5, max_grad_norm=2.1, norm_obs=True),
+        **dict(norm_reward=True, width=256, activation="relu", target_kl=None, dropout_rate=0.035),
+        **dict(num_weight_decay=2048, spectral_norm=True, thompson=True),
+    },
+}
 
 
-def test_vsppo_defaults_are_table_3_vsppo_column():
-    a = vsppo.Args()
-    assert (a.total_timesteps, a.num_envs, a.num_steps, a.learning_rate, a.anneal_lr, a.adam_eps) == (
-        3_000_000,
-        1,
-        2048,
-        2.5e-4,
-        True,
-        1e-8,
-    )
-    assert (a.gamma, a.gae_lambda, a.num_minibatches, a.update_epochs) == (0.99, 0.89, 64, 9)
-    assert (a.norm_adv, a.clip_coef, a.clip_vloss, a.ent_coef, a.vf_coef, a.max_grad_norm) == (
-        False,
-        0.2,
-        False,
-        0.0,
-        0.5,
-        2.1,
-    )
-    assert (a.width, a.activation, a.dropout_rate, a.num_weight_decay) == (256, "relu", 0.035, 2048)
-    assert a.spectral_norm and a.thompson and a.norm_obs and a.norm_reward
+@pytest.mark.parametrize("name", TABLE_3)
+def test_defaults_are_the_table_3_column(name):
+    args = {"ppo": ppo, "vsppo": vsppo}[name].Args()
+    assert {key: getattr(args, key) for key in TABLE_3[name]} == TABLE_3[name]
+    assert hasattr(args, "dropout_rate") == (name == "vsppo")  # PPO has none of VSOP's Bayesian parts
 
 
 # ---------------------------------------------------------------- the loss
