@@ -365,6 +365,24 @@ def test_crashed_trial_is_failed_with_its_log_and_the_study_goes_on(standin: Pat
     assert "was started with other settings (seeds: [1] there, [1, 2] here)" in capsys.readouterr().err
 
 
+def test_several_envs_are_averaged_as_normalised_scores(standin: Path, tmp_path: Path):
+    from benchmark.report import read_reference
+
+    envs = ["Hopper-v4", "Walker2d-v4"]
+    argv = tune_cmd(standin, tmp_path, "two", "--trials", "1", "--last-n", "2", "--", *FAST, "--total-timesteps", "300")
+    argv[argv.index("--env-ids") + 1 : argv.index("--env-ids") + 2] = envs
+    assert tune.main(argv) == 0
+    trial = load(tmp_path, "two").trials[0]
+    refs = read_reference(ROOT / "benchmark" / "reference_scores.csv")
+    scores = trial.user_attrs["scores"]
+    assert [s["env_id"] for s in scores] == envs
+    expected = [
+        (s["final_return"] - refs[s["env_id"]][0]) / (refs[s["env_id"]][1] - refs[s["env_id"]][0]) for s in scores
+    ]
+    assert [s["normalised"] for s in scores] == pytest.approx(expected)
+    assert trial.value == pytest.approx(sum(expected) / 2)
+
+
 def test_median_pruning_stops_a_worse_trial(standin: Path, tmp_path: Path):
     more = ["--trials", "2", "--prune", "--prune-startup", "1", "--prune-warmup", "0", "--poll", "0.05"]
     extra = ["--", *FAST, "--total-timesteps", "2000", "--sleep", "0.05", "--good-on", "trial0"]
