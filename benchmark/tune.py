@@ -897,7 +897,9 @@ def format_counts(study) -> str:
     counts = count_states(study)
     order = ("COMPLETE", "PRUNED", "FAIL", "RUNNING", "WAITING")
     parts = [f"{counts.get(s, 0)} {s.lower()}" for s in order if counts.get(s)]
-    return f"study {study.study_name!r}: {sum(counts.values())} trials" + (f" ({', '.join(parts)})" if parts else "")
+    return f"study {study.study_name!r}: {plural(sum(counts.values()), 'trial')}" + (
+        f" ({', '.join(parts)})" if parts else ""
+    )
 
 
 def complete_trials(study):
@@ -1215,7 +1217,7 @@ def main(argv: list[str] | None = None) -> int:
     s.cwd.mkdir(parents=True, exist_ok=True)
     runs = len(s.env_ids) * len(s.seeds)
     print(
-        f"study {s.study_name!r} in {args.storage}: {args.trials} trials of {plural(runs, 'run')} "
+        f"study {s.study_name!r} in {args.storage}: {plural(args.trials, 'trial')} of {plural(runs, 'run')} "
         f"of {s.total_timesteps:,} steps ({', '.join(s.env_ids)}; seeds {' '.join(map(str, s.seeds))}); "
         f"runs in {s.cwd}",
         flush=True,
