@@ -27,6 +27,11 @@ ALGORITHM_SPECIFIC = {
     "update": "the update of the algorithm (PPO: clip fractions and --target-kl)",
     "advantage_histograms": "what the policy gradient sees of the advantages",
 }
+# names algorithm-specific in one family only, on top of ALGORITHM_SPECIFIC
+FAMILY_SPECIFIC = {
+    "continuous": {},
+    "procgen": {"torso": "the IMPALA CNN, or with consistent dropout and a spectrally normalised dense layer"},
+}
 BANNER = "# Plumbing:"
 
 
@@ -63,14 +68,15 @@ def plumbing_names(path: Path) -> list[str]:
     return [name for name, (line, _) in located_definitions(path).items() if line > banner_line]
 
 
-def differences(scripts: list[Path]) -> list[str]:
-    """One line per shared name whose code is not the same in every script that defines it."""
+def differences(scripts: list[Path], specific: dict[str, str] | None = None) -> list[str]:
+    """One line per shared name whose code is not the same in every script that defines it, the names of
+    ALGORITHM_SPECIFIC and of `specific` (a family's own) aside."""
     defs = {path.name: definitions(path) for path in scripts}
     names = sorted({name for d in defs.values() for name in d})
     report = []
     for name in names:
         holders = [script for script, d in defs.items() if name in d]
-        if len(holders) < 2 or name in ALGORITHM_SPECIFIC:
+        if len(holders) < 2 or name in ALGORITHM_SPECIFIC or name in (specific or {}):
             continue
         variants: dict[str, list[str]] = {}
         for script in holders:
@@ -82,7 +88,7 @@ def differences(scripts: list[Path]) -> list[str]:
 
 @pytest.mark.parametrize("family", [f for f, scripts in FAMILIES.items() if len(scripts) >= 2])
 def test_shared_names_are_identical(family):
-    problems = differences(FAMILIES[family])
+    problems = differences(FAMILIES[family], FAMILY_SPECIFIC[family])
     assert not problems, "\n".join(problems)
 
 
@@ -94,7 +100,7 @@ def test_layout_args_algorithm_main_then_plumbing(family):
         plumbing = plumbing_names(path)
         before = names[: names.index(plumbing[0])]
         assert before[-1] == "main", f"{path.name}: main() should close the algorithm part, not {before[-1]}"
-        specific = [name for name in plumbing if name in ALGORITHM_SPECIFIC]
+        specific = [name for name in plumbing if name in ALGORITHM_SPECIFIC or name in FAMILY_SPECIFIC[family]]
         assert not specific, f"{path.name}: algorithm-specific {specific} under the plumbing banner"
     # every script of a family has the same plumbing, in the same order
     orders = {path.name: plumbing_names(path) for path in FAMILIES[family]}

@@ -1,0 +1,298 @@
+"""Tests of vsop_procgen.py and ppo_procgen.py: the network, the rollout on EnvPool's reset steps, the test
+envs, and short runs of both scripts on real EnvPool games."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars
+from tests.procgen_fakes import ENV, MARKER, STEP, FakeProcgen
+
+vsop = load_script("vsop_procgen")
+ppo = load_script("ppo_procgen")
+SCRIPTS = {"vsop_procgen": vsop, "ppo_procgen": ppo}
+torch.set_num_threads(1)  # as the scripts: on a busy CPU, more threads only wait on each other
+
+
+def make_args(script, **overrides):
+    return dataclasses.replace(script.Args(progress=False, cuda=False), **overrides)
+
+
+# ---------------------------------------------------------------- defaults and configuration
+
+
+def test_defaults_are_table_8_and_the_protocol():
+    v, p = vsop.Args(), ppo.Args()
+    for a in (v, p):
+        assert (a.env_id, a.distribution_mode, a.num_levels, a.start_level, a.test_envs) == (
+            "starpilot",
+            "easy",
+            200,
+            0,
+            True,
+        )
+        assert (a.total_timesteps, a.num_envs, a.num_steps, a.gamma) == (25_000_000, 64, 256, 0.999)
+        assert (a.max_grad_norm, a.vf_coef, a.adam_eps, a.num_minibatches, a.update_epochs) == (0.5, 0.5, 1e-5, 8, 3)
+        assert a.norm_reward
+    assert (v.learning_rate, v.gae_lambda, v.dropout_rate, v.ent_coef, v.num_weight_decay) == (
+        4.5e-4,
+        0.88,
+        0.075,
+        1e-5,
+        float("inf"),
+    )
+    assert not v.anneal_lr and v.spectral_norm and v.thompson and v.relu_advantage
+    assert (p.learning_rate, p.gae_lambda, p.ent_coef, p.clip_coef) == (5e-4, 0.95, 0.01, 0.2)
+    assert p.anneal_lr and p.norm_adv and p.clip_vloss
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_each_script_s_config_holds_its_defaults(name):
+    script = SCRIPTS[name]
+    values = script.load_config(str(ROOT / "configs" / "procgen" / f"{name.removesuffix('_procgen')}.toml"))
+    defaults = script.Args()
+    assert {key: getattr(defaults, key) for key in values} == values
+    script.validate_args(dataclasses.replace(defaults, **values))
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"env_id": "StarPilot-v0"}, "unknown game 'StarPilot-v0'; --env-id is one of bigfish, bossfight,"),
+        ({"num_envs": 0}, "--num-envs must be positive"),
+        ({"num_levels": -1}, "--num-levels must not be negative"),
+        ({"learning_rate": -1.0}, "--learning-rate must be positive"),
+        ({"gae_lambda": 1.5}, "--gae-lambda must be in [0, 1]"),
+        ({"value_chunk_size": 0}, "--value-chunk-size must be positive"),
+        ({"num_steps": 30, "num_envs": 1}, "is not divisible by --num-minibatches"),
+    ],
+)
+def test_bad_numbers_are_usage_errors(overrides, message):
+    for script in SCRIPTS.values():
+        with pytest.raises(script.UsageError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            script.validate_args(make_args(script, **overrides))
+
+
+# ---------------------------------------------------------------- network
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_impala_cnn_shapes_and_parameter_count(name):
+    script = SCRIPTS[name]
+    agent = script.Agent(15, make_args(script))
+    obs = torch.randint(0, 256, (5, 3, 64, 64), dtype=torch.uint8)
+    assert agent.features(obs).shape == (5, 256)
+    action, logits = agent.act(obs)
+    assert action.shape == (5,) and logits.shape == (5, 15)
+    logprob, entropy, value = agent.log_prob_entropy_value(obs, action)
+    assert logprob.shape == entropy.shape == value.shape == agent.get_value(obs).shape == (5,)
+
+    def conv(c_in, c_out):
+        return 9 * c_in * c_out + c_out
+
+    def sequence(c_in, c_out):  # a conv, then two residual blocks of two convs
+        return conv(c_in, c_out) + 4 * conv(c_out, c_out)
+
+    expected = sequence(3, 16) + sequence(16, 32) + sequence(32, 32) + (2048 * 256 + 256) + (256 * 15 + 15) + 257
+    assert sum(p.numel() for p in agent.parameters()) == expected == 626_256
+    # the heads: orthogonal with gains 0.01 and 1, zero biases
+    for head, gain in ((agent.actor, 0.01), (agent.critic, 1.0)):
+        w = head.weight.detach()
+        assert torch.allclose(w @ w.T, gain**2 * torch.eye(w.shape[0]), atol=1e-6) and not head.bias.any()
+
+
+def test_inputs_are_scaled_by_1_over_255():
+    agent = ppo.Agent(15, make_args(ppo))
+    obs = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8)
+    assert torch.equal(agent.features(obs), agent.torso(obs.float() / 255.0))
+
+
+def test_dropout_after_flatten_relu_and_dense_relu_and_spectral_norm_of_the_dense_layer():
+    torso = vsop.Agent(15, make_args(vsop)).torso
+    kinds = [type(m).__name__ for m in torso]
+    assert kinds == [
+        "ConvSequence",
+        "ConvSequence",
+        "ConvSequence",
+        "Flatten",
+        "ReLU",
+        "ConsistentDropout",
+        "SpectralNorm",
+        "ReLU",
+        "ConsistentDropout",
+    ]
+    assert (torso[5].num_features, torso[5].p, torso[8].num_features, torso[8].p) == (2048, 0.075, 256, 0.075)
+    assert not any(isinstance(m, vsop.ConsistentDropout) for m in torso[:3].modules())
+    assert [type(m).__name__ for m in ppo.Agent(15, make_args(ppo)).torso][3:] == ["Flatten", "ReLU", "Linear", "ReLU"]
+    # the dense layer's map is x (W / sigma)^T + b, sigma converging to W's largest singular value
+    dense = torso[6]
+    x = torch.randn(3, 2048)
+    dense(x)  # a forward in training mode runs one power iteration
+    for _ in range(1000):
+        dense.power_iteration()
+    w = dense.layer.weight.detach()
+    assert torch.isclose(dense.sigma(), torch.linalg.matrix_norm(w, 2), rtol=1e-3)
+    dense.eval()
+    expected = torch.nn.functional.linear(x, w / dense.sigma(), dense.layer.bias)
+    assert torch.allclose(dense(x), expected, atol=1e-5)
+    assert torch.isclose(torch.linalg.matrix_norm(w / dense.sigma(), 2), torch.tensor(1.0), rtol=1e-3)
+
+
+def test_one_dropout_mask_per_forward_call_shared_by_the_batch():
+    torso = vsop.Agent(15, make_args(vsop, dropout_rate=0.5)).torso
+    torso.train()
+    hidden = torch.ones(6, 256)
+    out = torso[8](hidden)
+    assert (out == out[0]).all() and (out[0] == 0).any()  # one mask for every row
+    assert not torch.equal(torso[8](hidden), out)  # a new call, a new mask
+
+
+def test_one_mask_per_posterior_sample_across_value_chunks():
+    args = make_args(vsop, dropout_rate=0.5)
+    agent = vsop.Agent(15, args).train()
+    obs = torch.randint(0, 256, (10, 3, 64, 64), dtype=torch.uint8)
+    with torch.inference_mode(), vsop.fixed_spectral_norm(agent):  # as in the rollout: the network fixed
+        torch.manual_seed(3)
+        whole = vsop.posterior_value(agent, obs, dataclasses.replace(args, value_chunk_size=10))
+        torch.manual_seed(3)
+        chunks = vsop.posterior_value(agent, obs, dataclasses.replace(args, value_chunk_size=3))
+        assert torch.allclose(whole, chunks, atol=1e-6)
+        # the check has teeth: chunks without held masks each draw their own
+        torch.manual_seed(3)
+        assert not torch.allclose(whole, vsop.chunked(agent.get_value, obs, 3), atol=1e-3)
+        # K samples: K masks, averaged
+        torch.manual_seed(3)
+        two = vsop.posterior_value(agent, obs, dataclasses.replace(args, value_chunk_size=3, num_advantage_samples=2))
+        torch.manual_seed(3)
+        first = vsop.posterior_value(agent, obs, args)
+        second = vsop.posterior_value(agent, obs, args)
+        assert torch.allclose(two, (first + second) / 2, atol=1e-6)
+
+
+# ---------------------------------------------------------------- rollouts on EnvPool's reset steps
+
+
+def fake_envs(script, lengths, marker=0, scale_rewards=False, gamma=0.99):
+    envs = script.EnvPoolVector(FakeProcgen(lengths, marker), len(lengths), gamma, scale_rewards)
+    envs.reset()
+    return envs
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_no_reset_step_enters_the_batch(name):
+    script = SCRIPTS[name]
+    lengths = [3, 5, 7, 40]
+    args = make_args(script, num_envs=4, num_steps=8)
+    agent = script.Agent(15, args)
+    envs = fake_envs(script, lengths)
+    episodes = []
+    for _ in range(2):  # the second rollout starts where the first stopped, maybe on a reset step
+        batch = script.rollout_and_advantages(
+            agent, envs, None, args, torch.device("cpu"), lambda kind, *e: episodes.append((kind, e[1], e[2]))
+        )
+        obs = batch.obs.numpy()
+        t, env = obs[(slice(None), slice(None), *STEP)], obs[(slice(None), slice(None), *ENV)]
+        assert (env == np.arange(4)).all()
+        assert (batch.rewards == 1).all()  # a reset step would have reward 0
+        for e, length in enumerate(lengths):
+            # every transition starts in a live state: the terminal observation is never acted on
+            assert (t[:, e] < length).all()
+            assert np.array_equal(batch.dones[:, e], t[:, e] == length - 1)
+            # the state after t is t + 1, or, after the end of an episode, the first state of the next
+            for i in range(args.num_steps - 1):
+                assert t[i + 1, e] == (0 if batch.dones[i, e] else t[i, e] + 1)
+    assert envs.env.reset_steps > 0
+    # episodes report their raw returns and lengths, once each
+    assert episodes and all(kind == "charts" and ret == length for kind, ret, length in episodes)
+    assert sorted({length for _, _, length in episodes}) == [3, 5, 7]
+    assert sum(1 for *_, length in episodes if length == 3) == 16 // 3  # env 0: 16 transitions, 5 episodes
+
+
+def test_the_test_envs_never_feed_the_batch_and_act_in_eval_mode():
+    args = make_args(vsop, num_envs=3, num_steps=6, dropout_rate=0.5)
+    agent = vsop.Agent(15, args)
+    envs, test_envs = fake_envs(vsop, [2, 4, 50]), fake_envs(vsop, [1, 2, 3], marker=200)
+    modes = []
+    act = agent.act
+
+    def recording_act(obs):
+        modes.append((int(obs[(0, *MARKER)]), agent.training))
+        return act(obs)
+
+    agent.act = recording_act
+    reports = []
+    batch = vsop.rollout_and_advantages(
+        agent, envs, test_envs, args, torch.device("cpu"), lambda kind, *e: reports.append((kind, e[2]))
+    )
+    assert (batch.obs.numpy()[(slice(None), slice(None), *MARKER)] == 0).all()
+    assert (batch.next_obs.numpy()[(slice(None), *MARKER)] == 0).all()
+    assert {mode for marker, mode in modes if marker == 200} == {False}  # eval mode: no dropout
+    assert {mode for marker, mode in modes if marker == 0} == {True}  # Thompson sampling
+    test_lengths = [length for kind, length in reports if kind == "test"]
+    assert test_lengths and set(test_lengths) <= {1, 2, 3}
+    assert {length for kind, length in reports if kind == "charts"} == {2, 4}
+
+
+def test_reward_scaling_by_the_running_std_of_the_discounted_return():
+    envs = fake_envs(vsop, [2, 3], scale_rewards=True, gamma=0.9)
+    returns, rms = np.zeros(2), vsop.RunningMeanStd()
+    for _ in range(12):
+        resetting = envs.resetting.copy()
+        _, reward, done, _ = envs.step(np.zeros(2, dtype=np.int64))
+        live = ~resetting
+        returns[live] = returns[live] * 0.9 + 1.0
+        rms.update(returns[live])
+        expected = np.where(live, np.clip(1.0 / np.sqrt(rms.var + 1e-8), -10, 10), 0.0)
+        assert np.allclose(reward, expected)
+        returns[done] = 0.0
+    batch = np.random.default_rng(0).normal(3, 2, 1000)
+    r = vsop.RunningMeanStd()
+    for part in np.split(batch, 10):
+        r.update(part)
+    assert np.isclose(r.mean, batch.mean(), rtol=1e-3) and np.isclose(r.var, batch.var(), rtol=1e-3)
+
+
+def test_missing_qt_runtime_is_a_one_line_error_naming_the_package(monkeypatch):
+    import envpool
+
+    def fail(*args, **kwargs):
+        raise ImportError("libQt5Gui.so.5: cannot open shared object file: No such file or directory")
+
+    monkeypatch.setattr(envpool, "make_gymnasium", fail)
+    with pytest.raises(vsop.UsageError, match="needs the Qt 5 runtime.*apt-get install libqt5gui5"):
+        vsop.make_envs(make_args(vsop), 200, 0)
+
+
+# ---------------------------------------------------------------- runs on EnvPool
+
+
+SMOKE = ["--num-envs", "4", "--num-steps", "32", "--total-timesteps", "256", "--num-minibatches", "2"]
+SMOKE += ["--update-epochs", "1", "--env-id", "bossfight", "--seed", "3", "--value-chunk-size", "48"]
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_two_iterations_write_every_tag(tmp_path, name):
+    result = run_script(name, *SMOKE, "--no-compile", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "| run folder runs/bossfight__" in result.stdout
+    (run_dir,) = run_dirs(tmp_path)
+    tags = scalars(run_dir)
+    expected = {"charts/episodic_return", "charts/episodic_length", "test/episodic_return", "test/episodic_length"}
+    expected |= {"charts/SPS", "charts/learning_rate", "losses/value_loss", "losses/policy_loss", "losses/entropy"}
+    expected |= {"losses/approx_kl", "losses/explained_variance"}
+    assert expected <= set(tags), sorted(tags)
+    assert [step for step, _ in tags["charts/SPS"]] == [256]  # from the second iteration
+    assert "histograms/advantages" in histogram_tags(run_dir)
+    assert all(length > 0 for _, length in tags["test/episodic_length"])
+    assert (run_dir / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_unknown_game_is_one_line_and_exit_code_2(tmp_path, name):
+    result = run_script(name, "--env-id", "pong", cwd=tmp_path)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"{name}.py: error: unknown game 'pong'; --env-id is one of " + ", ".join(vsop.GAMES)
+    ]

@@ -1,0 +1,1218 @@
+"""VSOP for ProcGen (EnvPool): the generalisation benchmark of the paper's Appendix E.3 and Table 8.
+
+"ReLU to the Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages",
+Jesson, Lu, Gupta, Beltran-Velez, Filos, Foerster, Gal (ICML 2024), arXiv:2306.01460.
+
+VSOP is A3C-style on-policy actor-critic with three changes:
+  1. the policy gradient uses only positive advantages, relu(A) * grad log pi (no ratio, no clipping);
+  2. spectral normalisation of the dense layer of the shared torso;
+  3. dropout as approximate Bayesian inference, so acting with a freshly sampled dropout mask is Thompson
+     sampling (Table 8: N = inf, i.e. no weight decay).
+
+The network is the IMPALA CNN of CleanRL's ppo_procgen.py with one torso for actor and critic. The protocol
+is the "easy" one of Cobbe et al. (2020): train on levels 0..199, test on the full level distribution with a
+second vector env stepped alongside training (the policy in eval mode; its transitions never enter a batch).
+
+Usage:
+    python vsop_procgen.py --env-id starpilot
+    python vsop_procgen.py --config configs/procgen/vsop.toml --env-id coinrun --seed 2
+    python vsop_procgen.py --resume runs/starpilot__vsop_procgen__1__1700000000
+"""
+
+import collections
+import contextlib
+import copy
+import dataclasses
+import datetime
+import difflib
+import importlib.util
+import math
+import os
+import random
+import shutil
+import signal
+import sys
+import time
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+SCRIPT = Path(__file__).stem
+
+
+@dataclass
+class Args:
+    exp_name: Annotated[
+        str, tyro.conf.arg(help_behavior_hint=f"(default: the --config file's name, else {SCRIPT})")
+    ] = SCRIPT
+    """the name of this experiment; part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    config: str | None = None
+    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    torch_threads: int = 1
+    """CPU threads for torch; more can speed up the CNN on an idle CPU of many cores, and slow it down on a busy one"""
+    compile: bool = True
+    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    track: bool = False
+    """track the run with Weights and Biases"""
+    wandb_project_name: str = "vsop"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
+        default_factory=sys.stdout.isatty
+    )
+    """show a progress bar; plain log lines otherwise"""
+
+    # Checkpoints
+    checkpoint_every: int = 10
+    """write runs/{run_name}/checkpoint.pt every this many iterations (0 disables)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (the file or its run folder)"""
+    save_model: bool = False
+    """write runs/{run_name}/model.pt at the end"""
+
+    # Protocol (Cobbe et al. 2020, "easy": train on 200 levels, test on the full distribution)
+    env_id: str = "starpilot"
+    """the ProcGen game: bigfish, bossfight, caveflyer, chaser, climber, coinrun, dodgeball, fruitbot, heist,
+    jumper, leaper, maze, miner, ninja, plunder or starpilot"""
+    distribution_mode: Literal["easy", "hard"] = "easy"
+    """the difficulty of the levels"""
+    num_levels: int = 200
+    """the number of training levels (0: the full distribution)"""
+    start_level: int = 0
+    """the seed of the first training level"""
+    test_envs: bool = True
+    """step num_envs test envs on the full level distribution alongside training, logged as test/"""
+
+    # Algorithm (defaults: the paper's Table 8, VSOP column; the rest as the authors' ProcGen code)
+    total_timesteps: int = 25_000_000
+    """total timesteps of the experiment"""
+    learning_rate: float = 4.5e-4
+    """the learning rate of the optimizer"""
+    adam_eps: float = 1e-5
+    """the epsilon of the optimizer"""
+    num_envs: int = 64
+    """the number of parallel environments"""
+    num_steps: int = 256
+    """the number of steps to run in each environment per rollout"""
+    anneal_lr: bool = False
+    """anneal the learning rate linearly to 0"""
+    gamma: float = 0.999
+    """the discount factor gamma"""
+    gae_lambda: float = 0.88
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: int = 8
+    """the number of minibatches per epoch"""
+    update_epochs: int = 3
+    """the number of epochs over each rollout"""
+    relu_advantage: bool = True
+    """weight the policy gradient by relu(A); --no-relu-advantage uses A (the paper's "no ReLU" ablation)"""
+    ent_coef: float = 1e-5
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss 0.5 * mean((V - R)^2)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for gradient clipping"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return (clipped to +-10)"""
+    value_chunk_size: int = 2048
+    """observations per forward pass when computing the values for GAE (bounds memory)"""
+
+    # Approximate Bayesian inference
+    dropout_rate: float = 0.075
+    """dropout rate after the flatten-ReLU and after the dense layer's ReLU"""
+    spectral_norm: bool = True
+    """spectrally normalise the dense layer of the torso"""
+    num_weight_decay: float = math.inf
+    """N in the weight decay (1 - p) / (2 N) of the dropout prior; inf gives Adam without decay"""
+    thompson: bool = True
+    """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""
+    num_advantage_samples: int = 1
+    """the number of posterior value samples averaged for GAE"""
+
+
+def validate_algorithm_args(args: Args) -> None:
+    """Reject settings of this algorithm that cannot train (validate_args checks the ones all scripts share)."""
+    if args.num_advantage_samples <= 0:
+        raise UsageError(f"--num-advantage-samples must be positive, got {args.num_advantage_samples}")
+    if not args.num_weight_decay > 0:
+        raise UsageError(f"--num-weight-decay must be positive, got {args.num_weight_decay}")
+    if not 0 <= args.dropout_rate < 1:
+        raise UsageError(f"--dropout-rate must be in [0, 1), got {args.dropout_rate}")
+
+
+# ---------------------------------------------------------------- network
+
+
+class ConsistentDropout(nn.Module):
+    """Dropout with one Bernoulli mask per forward call, shared by every row of the batch.
+
+    A mask is one sample of the network's weights from the approximate posterior, so a whole batch is
+    evaluated under one sampled network. Identity in eval mode. presample(n) draws the masks of the next
+    n calls (a rollout's steps) in one Bernoulli call instead of n; calls beyond n draw their own. Within
+    held_masks() every call uses the same mask (one posterior sample over several chunks of a batch).
+    """
+
+    def __init__(self, num_features: int, p: float):
+        super().__init__()
+        self.num_features, self.p = num_features, p
+        self.presampled = None  # an iterator over masks drawn by presample()
+        self.held = None  # the mask of every call within held_masks()
+
+    def sample(self, n: int, device: torch.device, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """n masks, scaled by 1 / (1 - p)."""
+        keep = 1.0 - self.p
+        return torch.empty(n, self.num_features, device=device, dtype=dtype).bernoulli_(keep).div_(keep)
+
+    def presample(self, n: int, device: torch.device) -> None:
+        self.presampled = iter(self.sample(n, device))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0:
+            return x
+        mask = self.held
+        if mask is None and self.presampled is not None:
+            mask = next(self.presampled, None)
+        if mask is None:
+            mask = self.sample(1, x.device, x.dtype)[0]
+        return x * mask
+
+
+@contextlib.contextmanager
+def presampled_masks(net: nn.Module, num_calls: int, device: torch.device):
+    """Within, each dropout layer of net (in training mode) uses masks drawn on entry, one per call."""
+    layers = [m for m in net.modules() if isinstance(m, ConsistentDropout) and m.training and m.p > 0]
+    for m in layers:
+        m.presample(num_calls, device)
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.presampled = None
+
+
+@contextlib.contextmanager
+def held_masks(net: nn.Module, device: torch.device):
+    """Within, each dropout layer of net (in training mode) uses one mask, drawn on entry, for every call."""
+    layers = [m for m in net.modules() if isinstance(m, ConsistentDropout) and m.training and m.p > 0]
+    for m in layers:
+        m.held = m.sample(1, device)[0]
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.held = None
+
+
+def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class ResidualBlock(nn.Module):
+    """x + conv(relu(conv(relu(x)))), two 3x3 convolutions that keep the shape."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv0 = nn.Conv2d(channels, channels, kernel_size=3, padding=1)
+        self.conv1 = nn.Conv2d(channels, channels, kernel_size=3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv1(F.relu(self.conv0(F.relu(x))))
+
+
+class ConvSequence(nn.Sequential):
+    """A 3x3 convolution, a 3x3 max-pool of stride 2 (halving height and width) and two residual blocks."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__(
+            nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1),
+            nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
+            ResidualBlock(out_channels),
+            ResidualBlock(out_channels),
+        )
+
+
+class SpectralNorm(nn.Module):
+    """A linear layer with weight W / sigma, sigma the largest singular value of W (Miyato et al., 2018).
+
+    The estimate of torch.nn.utils.parametrizations.spectral_norm: sigma = u^T W v, with u and v from
+    power iteration and no gradient through them; one power iteration per forward in training mode, none
+    in eval mode. x (W / sigma)^T + b is computed as (x W^T) / sigma + b, the same map with the division
+    on the output instead of the weight, which is cheaper in the backward pass and compiles where torch's
+    parametrization does not.
+    """
+
+    def __init__(self, layer: nn.Linear, eps: float = 1e-12):
+        super().__init__()
+        self.layer, self.eps = layer, eps
+        self.register_buffer("u", F.normalize(layer.weight.new_empty(layer.out_features).normal_(), dim=0, eps=eps))
+        self.register_buffer("v", F.normalize(layer.weight.new_empty(layer.in_features).normal_(), dim=0, eps=eps))
+        self.fixed_weight = None  # W / sigma while fixed_spectral_norm() holds the network fixed
+        for _ in range(15):  # as torch does, so that the first sigma is already accurate
+            self.power_iteration()
+
+    @torch.no_grad()
+    def power_iteration(self) -> None:
+        self.u.copy_(F.normalize(torch.mv(self.layer.weight, self.v), dim=0, eps=self.eps))
+        self.v.copy_(F.normalize(torch.mv(self.layer.weight.t(), self.u), dim=0, eps=self.eps))
+
+    def sigma(self) -> torch.Tensor:
+        return torch.dot(self.u, torch.mv(self.layer.weight, self.v))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fixed_weight is not None:
+            return F.linear(x, self.fixed_weight, self.layer.bias)
+        if self.training:
+            self.power_iteration()
+        return torch.addcdiv(self.layer.bias, F.linear(x, self.layer.weight), self.sigma())
+
+
+@contextlib.contextmanager
+def fixed_spectral_norm(agent: nn.Module):
+    """Hold the spectrally normalised weights fixed, e.g. for a rollout, during which the parameters do not
+    change: each layer runs one power iteration (in training mode) and divides its weight once, on entry."""
+    layers = [m for m in agent.modules() if isinstance(m, SpectralNorm)]
+    with torch.no_grad():
+        for m in layers:
+            if m.training:
+                m.power_iteration()
+            m.fixed_weight = m.layer.weight / m.sigma()
+    try:
+        yield
+    finally:
+        for m in layers:
+            m.fixed_weight = None
+
+
+def torso(args: Args) -> nn.Sequential:
+    """The IMPALA CNN, its flatten-ReLU and dense layer followed by consistent dropout; the dense layer
+    spectrally normalised."""
+    dense = nn.Linear(32 * 8 * 8, 256)
+    return nn.Sequential(
+        ConvSequence(3, 16),
+        ConvSequence(16, 32),
+        ConvSequence(32, 32),
+        nn.Flatten(),
+        nn.ReLU(),
+        ConsistentDropout(32 * 8 * 8, args.dropout_rate),
+        SpectralNorm(dense) if args.spectral_norm else dense,
+        nn.ReLU(),
+        ConsistentDropout(256, args.dropout_rate),
+    )
+
+
+class Agent(nn.Module):
+    """One torso for actor and critic (observations [..., 3, 64, 64] of bytes, scaled by 1/255); a categorical
+    actor head (orthogonal, gain 0.01) and a value head (gain 1)."""
+
+    def __init__(self, num_actions: int, args: Args):
+        super().__init__()
+        self.torso = torso(args)
+        self.actor = layer_init(nn.Linear(256, num_actions), 0.01)
+        self.critic = layer_init(nn.Linear(256, 1), 1.0)
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.torso(obs.to(torch.float32) / 255.0)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(self.features(obs)).squeeze(-1)
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample an action; also return the logits it was drawn from."""
+        logits = self.actor(self.features(obs))
+        return torch.multinomial(F.softmax(logits, dim=-1), 1).squeeze(-1), logits
+
+    def log_prob_entropy_value(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """log pi(action|obs), the policy's entropy and V(obs), from one pass through the torso."""
+        hidden = self.features(obs)
+        log_probs = F.log_softmax(self.actor(hidden), dim=-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1)
+        return log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1), entropy, self.critic(hidden).squeeze(-1)
+
+
+def categorical_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """log softmax(logits)[action]."""
+    return F.log_softmax(logits, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+
+def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
+    """AdamW with weight decay (1 - p) / (2 N): the Gaussian prior under which dropout is approximate
+    Bayesian inference. N = inf means no prior, i.e. plain Adam."""
+    weight_decay = (1 - args.dropout_rate) / (2 * args.num_weight_decay)
+    return torch.optim.AdamW(
+        agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=weight_decay, fused=True
+    )
+
+
+# ---------------------------------------------------------------- loss and advantages
+
+
+def vsop_loss(
+    logprob: torch.Tensor,
+    entropy: torch.Tensor,
+    value: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    args: Args,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-mean(relu(A) log pi) + vf_coef * 0.5 mean((V - R)^2) - ent_coef * entropy.
+
+    No probability ratio, no clipping, no advantage normalisation: actions with negative advantage
+    contribute no policy gradient.
+    """
+    weight = F.relu(advantages) if args.relu_advantage else advantages
+    pg_loss = -(weight * logprob).mean()
+    v_loss = 0.5 * (value - returns).square().mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    return loss, pg_loss, v_loss, entropy_loss
+
+
+def gae(
+    rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, dones: np.ndarray, gamma: float, lam: float
+) -> np.ndarray:
+    """Generalised advantage estimates, arrays shaped [num_steps, num_envs].
+
+    next_values[t] is the value of the state reached by step t, already 0 where it is terminal;
+    dones[t] marks the end of an episode at step t, which cuts the lambda-return there.
+    """
+    advantages = np.zeros_like(rewards)
+    last = np.zeros_like(rewards[0])
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages
+
+
+# ---------------------------------------------------------------- rollout and update
+
+
+@dataclass
+class Batch:
+    """One rollout, shaped [num_steps, num_envs, ...], and the values and advantages computed from it.
+
+    Row t of env e is that env's t-th transition of the rollout; EnvPool's reset steps are not among them.
+    """
+
+    obs: torch.Tensor  # bytes, [num_steps, num_envs, 3, 64, 64]
+    actions: torch.Tensor
+    logprobs: torch.Tensor  # under the policy each action was sampled from
+    rewards: np.ndarray  # scaled, as the update sees them
+    dones: np.ndarray  # the episode ended at this step (terminated or truncated)
+    next_obs: torch.Tensor  # each env's observation after its last transition of the rollout
+    values: np.ndarray | None = None  # V(obs), set with the advantages by rollout_and_advantages
+    advantages: np.ndarray | None = None
+
+    @property
+    def returns(self) -> np.ndarray:
+        """The lambda-returns, the critic's regression targets."""
+        return self.advantages + self.values
+
+
+def collect_rollout(
+    agent: Agent, envs: "EnvPoolVector", test_envs: "EnvPoolVector | None", args: Args, device, on_episode
+) -> Batch:
+    """Step every env until each has num_steps transitions, with actions sampled from the agent's policy.
+
+    A step that EnvPool spends resetting an env (the step after the end of its episode) is no transition and
+    is left out, so an env with a reset in the rollout takes one step more; an env that has its num_steps
+    already steps on (its surplus steps are not used). The test envs step alongside, with actions sampled
+    from the policy in eval mode (no dropout); they only report their episodes, as on_episode("test", ...).
+    """
+    T, E = args.num_steps, args.num_envs
+    obs = torch.empty((T, E) + envs.obs.shape[1:], dtype=torch.uint8, device=device)
+    actions = torch.empty((T, E), dtype=torch.long, device=device)
+    logits = torch.empty((T, E, envs.num_actions), device=device)
+    rewards, dones = np.zeros((T, E)), np.zeros((T, E))
+    next_obs = torch.empty((E,) + envs.obs.shape[1:], dtype=torch.uint8, device=device)
+    count = np.zeros(E, dtype=np.int64)  # transitions so far of each env
+    step = 0
+    while (count < T).any():
+        current = torch.from_numpy(envs.obs).to(device)
+        action, logit = agent.act(current)
+        if test_envs is not None:
+            training = agent.training
+            agent.eval()
+            test_action, _ = agent.act(torch.from_numpy(test_envs.obs).to(device))
+            agent.train(training)
+            for _, episodic_return, length in test_envs.step(test_action.cpu().numpy())[3]:
+                on_episode("test", step, episodic_return, length)
+        # record before stepping: envs may reuse their observation buffer
+        record = np.flatnonzero(~envs.resetting & (count < T))
+        rows, cols = torch.from_numpy(count[record]).to(device), torch.from_numpy(record).to(device)
+        obs[rows, cols], actions[rows, cols], logits[rows, cols] = current[cols], action[cols], logit[cols]
+        _, reward, done, episodes = envs.step(action.cpu().numpy())
+        rewards[count[record], record], dones[count[record], record] = reward[record], done[record]
+        count[record] += 1
+        full = record[count[record] == T]
+        next_obs[full] = torch.from_numpy(envs.obs[full]).to(device)
+        for _, episodic_return, length in episodes:
+            on_episode("charts", step, episodic_return, length)
+        step += 1
+    return Batch(obs, actions, categorical_log_prob(logits, actions), rewards, dones, next_obs)
+
+
+def values_for_gae(batch: Batch, value_fn) -> tuple[np.ndarray, np.ndarray]:
+    """Values of every state in the batch and of the state after each step (0 where that state is terminal).
+
+    value_fn maps a tensor of observations to their values; it sees every state of the batch in one call.
+    """
+    T, E = batch.rewards.shape
+    v = value_fn(torch.cat([batch.obs.reshape((T * E,) + batch.obs.shape[2:]), batch.next_obs])).cpu().numpy()
+    values = v[: T * E].reshape(T, E)
+    next_values = np.concatenate([values[1:], v[None, T * E :]])
+    next_values[batch.dones == 1] = 0.0
+    return values, next_values
+
+
+def chunked(fn, obs: torch.Tensor, chunk_size: int) -> torch.Tensor:
+    """fn(obs), computed chunk_size observations at a time, which bounds the memory of a pass over a batch."""
+    return torch.cat([fn(chunk) for chunk in obs.split(chunk_size)])
+
+
+def posterior_value(agent: Agent, obs: torch.Tensor, args: Args) -> torch.Tensor:
+    """The mean of num_advantage_samples posterior samples of the value function at obs.
+
+    Each sample is one dropout mask for every state, also when obs is passed through the network in chunks
+    of value_chunk_size. GAE is linear in the values, so averaging K samples of values is averaging K
+    samples of advantages.
+    """
+    samples = []
+    for _ in range(args.num_advantage_samples):
+        with held_masks(agent, obs.device):
+            samples.append(chunked(agent.get_value, obs, args.value_chunk_size))
+    return torch.stack(samples).mean(0)
+
+
+def rollout_and_advantages(
+    agent: Agent, envs: "EnvPoolVector", test_envs: "EnvPoolVector | None", args: Args, device, on_episode
+) -> Batch:
+    """Collect a rollout and its GAE advantages.
+
+    With Thompson sampling the network stays in training mode, so each step acts under a freshly sampled
+    dropout mask, i.e. a fresh sample of the policy from the posterior.
+    """
+    agent.train(args.thompson)
+    # one power iteration of the normalised layer for the whole rollout and its value samples
+    with torch.inference_mode(), fixed_spectral_norm(agent):
+        # the dropout masks of every step, drawn at once
+        with presampled_masks(agent, args.num_steps, device):
+            batch = collect_rollout(agent, envs, test_envs, args, device, on_episode)
+        batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))
+    batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
+    return batch
+
+
+def minibatch_loss(
+    agent: Agent, obs: torch.Tensor, actions: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor, args: Args
+) -> tuple[torch.Tensor, ...]:
+    """vsop_loss of one minibatch, and the log-probabilities; the part of the update that --compile compiles."""
+    logprob, entropy, value = agent.log_prob_entropy_value(obs, actions)
+    return *vsop_loss(logprob, entropy, value, advantages, returns, args), logprob
+
+
+def compile_loss(args: Args, device: torch.device):
+    """minibatch_loss, compiled by torch.compile unless --no-compile (or no C++ compiler for the CPU)."""
+    if not args.compile:
+        return minibatch_loss
+    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
+    if device.type == "cpu" and shutil.which(compiler) is None:
+        print(
+            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+            "(install it, or pass --no-compile)",
+            file=sys.stderr,
+        )
+        return minibatch_loss
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    torch._inductor.config.fallback_random = True
+    return torch.compile(minibatch_loss, dynamic=False)
+
+
+def update(
+    agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
+) -> dict[str, torch.Tensor]:
+    """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient.
+
+    loss_fn is minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
+    """
+    agent.train()
+    device = batch.obs.device
+    obs = batch.obs.reshape((-1,) + batch.obs.shape[2:])
+    actions = batch.actions.reshape(-1)
+    advantages = torch.as_tensor(batch.advantages.reshape(-1), dtype=torch.float32, device=device)
+    returns = torch.as_tensor(batch.returns.reshape(-1), dtype=torch.float32, device=device)
+    old_logprobs = batch.logprobs.reshape(-1)
+    batch_size = obs.shape[0]
+    minibatch_size = batch_size // args.num_minibatches
+    params = list(agent.parameters())
+    for _ in range(args.update_epochs):
+        # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
+        perm = torch.randperm(batch_size, device=device)
+        shuffled = [t[perm] for t in (obs, actions, advantages, returns, old_logprobs)]
+        for start in range(0, batch_size, minibatch_size):
+            mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
+                t[start : start + minibatch_size] for t in shuffled
+            )
+            loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(
+                agent, mb_obs, mb_actions, mb_advantages, mb_returns, args
+            )
+            for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+                p.grad = None
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+            if not torch.isfinite(loss + grad_norm):  # one check for both
+                name = "loss" if not torch.isfinite(loss) else "gradient norm"
+                raise Diverged(f"non-finite {name} at iteration {iteration}")
+            optimizer.step()
+    with torch.no_grad():
+        logratio = logprob - mb_old_logprobs
+        approx_kl = ((logratio.exp() - 1) - logratio).mean()
+    return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy_loss, "approx_kl": approx_kl}
+
+
+def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
+    """What is logged as histograms/: the advantages, and what the policy gradient sees of them."""
+    return {"advantages": batch.advantages, "relu_advantages": np.maximum(batch.advantages, 0.0)}
+
+
+# ---------------------------------------------------------------- main
+
+
+def main(args: Args) -> int:
+    """Train; returns the exit code: 0 when the run has finished, EXIT_STOPPED when a signal stopped it early
+    (its checkpoint resumes it)."""
+    validate_args(args)
+    if args.resume is not None:
+        checkpoint_path, checkpoint = load_checkpoint(args.resume)
+        run_dir = checkpoint_path.parent
+    else:
+        checkpoint, run_dir = None, Path("runs", new_run_name(args))
+    run_name = run_dir.name
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = select_device(args)
+    start_iteration = checkpoint["iteration"] + 1 if checkpoint is not None else 1
+    # a resumed run's envs start from a fresh reset, under seeds of their own
+    envs = make_envs(args, args.num_levels, args.seed + start_iteration - 1, scale_rewards=args.norm_reward)
+    test_envs = make_envs(args, 0, args.seed + 10_000 + start_iteration - 1) if args.test_envs else None
+    agent = Agent(envs.num_actions, args).to(device)
+    optimizer = make_optimizer(agent, args)
+    loss_fn = compile_loss(args, device)
+    global_step = 0
+    if checkpoint is not None:
+        if "optimizer" not in checkpoint:
+            close_envs(envs, test_envs)
+            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
+        try:
+            restore_checkpoint(checkpoint, agent, optimizer, envs)
+        except (RuntimeError, ValueError, KeyError):
+            close_envs(envs, test_envs)
+            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
+        global_step = checkpoint["global_step"]
+        if start_iteration > num_iterations:
+            close_envs(envs, test_envs)
+            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
+            return 0
+    print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
+    lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
+
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=dataclasses.asdict(args),
+            name=run_name,
+            id=run_name,
+            resume="allow",
+            save_code=True,
+        )
+    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
+    checkpoint_path = run_dir / "checkpoint.pt"
+    stop = StopRequest()
+    progress = Progress(args, num_iterations, global_step)
+
+    def on_episode(kind: str, step: int, episodic_return: float, length: int) -> None:
+        """kind: "charts" for a training episode, "test" for one of the test envs."""
+        episode_step = global_step + min(step + 1, args.num_steps) * args.num_envs
+        writer.add_scalar(f"{kind}/episodic_return", episodic_return, episode_step)
+        writer.add_scalar(f"{kind}/episodic_length", length, episode_step)
+        if kind == "charts":
+            progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+            progress.episode(episodic_return)
+
+    envs.reset()
+    if test_envs is not None:
+        test_envs.reset()
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            # the last finite state, restored if this iteration diverges
+            last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
+            if args.anneal_lr:
+                optimizer.param_groups[0]["lr"] = lr_at(iteration)
+            batch = rollout_and_advantages(agent, envs, test_envs, args, device, on_episode)
+            global_step += batch_size
+            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+            if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                raise Diverged(f"non-finite parameters at iteration {iteration}")
+
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+            for name, value in stats.items():
+                writer.add_scalar(f"losses/{name}", value.item(), global_step)
+            writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
+            for name, values in advantage_histograms(batch).items():
+                writer.add_histogram(f"histograms/{name}", values, global_step)
+            sps = progress.iteration(iteration, global_step)
+            if sps is not None:
+                writer.add_scalar("charts/SPS", sps, global_step)
+
+            stopping = stop.requested and iteration < num_iterations
+            if stopping or (
+                args.checkpoint_every and (iteration % args.checkpoint_every == 0 or iteration == num_iterations)
+            ):
+                save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
+            if stopping:
+                progress.print(
+                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                    f"continue with --resume {run_dir}"
+                )
+                return EXIT_STOPPED
+        env_stats = env_statistics(envs, args)
+    except Diverged as e:
+        agent.load_state_dict(last_finite[0])
+        optimizer.load_state_dict(last_finite[1])
+        save_checkpoint(checkpoint_path, agent, optimizer, envs, args, last_finite[2], iteration - 1)
+        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
+    finally:
+        progress.close()
+        writer.close()
+        close_envs(envs, test_envs)
+
+    if args.save_model:
+        torch.save(
+            {
+                "script": SCRIPT,
+                "args": dataclasses.asdict(args),
+                "agent": agent.state_dict(),
+                "env_statistics": env_stats,
+                "global_step": global_step,
+            },
+            run_dir / "model.pt",
+        )
+        print(f"model saved to {run_dir / 'model.pt'}")
+    return 0
+
+
+# ==================================================================================================
+# Plumbing: configuration, validation, environments, checkpoints, signals, progress.
+# The same in every script of the family (tests/test_script_family.py keeps it so).
+# ==================================================================================================
+
+
+# ---------------------------------------------------------------- errors
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line and exit code 2, before any training."""
+
+
+class Diverged(Exception):
+    """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
+
+
+# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
+# try again later); a finished run exits 0, so a grid runner knows which runs to resume
+EXIT_STOPPED = 75
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def load_config(path: str) -> dict:
+    """Read a TOML file of Args fields, checking every key and the type of every value."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    fields = {f.name: f for f in dataclasses.fields(Args)}
+    hints = typing.get_type_hints(Args)
+    for key, value in values.items():
+        if key not in fields or key == "config":
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
+        if not _has_type(value, hints[key]):
+            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
+        if hints[key] is float:  # TOML writes 2048 for 2048.0
+            values[key] = float(value)
+    return values
+
+
+def _has_type(value, hint) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return value in typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _type_name(hint) -> str:
+    if typing.get_origin(hint) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
+
+
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "progress")
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
+
+    A new run with --config takes the file's name as its default exp name.
+    """
+    args = tyro.cli(Args, args=argv)
+    defaults = Args()
+    if args.resume is not None:
+        saved = load_checkpoint(args.resume)[1]["args"]
+        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
+        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
+    elif args.config is not None:
+        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
+    if args.config is not None:
+        defaults = dataclasses.replace(defaults, **load_config(args.config))
+    if defaults != Args():
+        args = tyro.cli(Args, args=argv, default=defaults)
+    return args
+
+
+GAMES = (
+    "bigfish",
+    "bossfight",
+    "caveflyer",
+    "chaser",
+    "climber",
+    "coinrun",
+    "dodgeball",
+    "fruitbot",
+    "heist",
+    "jumper",
+    "leaper",
+    "maze",
+    "miner",
+    "ninja",
+    "plunder",
+    "starpilot",
+)
+
+
+def validate_args(args: Args) -> None:
+    """Reject settings that cannot train, before anything is built."""
+    if args.env_id not in GAMES:
+        raise UsageError(f"unknown game {args.env_id!r}; --env-id is one of {', '.join(GAMES)}")
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "torch_threads",
+        "value_chunk_size",
+    ):
+        if getattr(args, name) <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("num_levels", "start_level"):
+        if getattr(args, name) < 0:
+            raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    for name in ("learning_rate", "max_grad_norm", "adam_eps"):
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.checkpoint_every < 0:
+        raise UsageError("--checkpoint-every must not be negative")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise UsageError(
+            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
+        )
+    if args.total_timesteps < batch_size:
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
+        )
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
+    validate_algorithm_args(args)
+
+
+# ---------------------------------------------------------------- environments
+
+
+class RunningMeanStd:
+    """The running mean and variance of a stream of numbers (Chan et al.'s parallel update)."""
+
+    def __init__(self):
+        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        if len(x) == 0:
+            return
+        mean, var, n = float(np.mean(x)), float(np.var(x)), len(x)
+        delta, total = mean - self.mean, self.count + n
+        self.mean += delta * n / total
+        self.var = (self.var * self.count + var * n + delta**2 * self.count * n / total) / total
+        self.count = total
+
+
+class EnvPoolVector:
+    """An EnvPool vector env (its Gymnasium API), with its reset steps marked and its rewards scaled.
+
+    EnvPool resets a finished env on that env's next step: the action is ignored and the step returns the
+    first observation of a new episode. `resetting` marks the envs whose next step is such a reset step; it
+    is no transition, so it is neither counted in an episode nor scaled, and the rollout leaves it out.
+    With scale_rewards, rewards are divided by the running std of the discounted return (as Gymnasium's
+    NormalizeReward, over all envs) and clipped to +-10. Episode returns and lengths are the raw ones.
+    """
+
+    def __init__(self, env, num_envs: int, gamma: float, scale_rewards: bool):
+        self.env, self.num_envs, self.gamma, self.scale_rewards = env, num_envs, gamma, scale_rewards
+        self.num_actions = int(env.action_space.n)
+        self.return_rms = RunningMeanStd()
+        self.obs = None
+
+    def reset(self) -> np.ndarray:
+        self.obs, _ = self.env.reset()
+        E = self.num_envs
+        self.resetting = np.zeros(E, dtype=bool)
+        self.episode_return, self.episode_length = np.zeros(E), np.zeros(E, dtype=np.int64)
+        self.discounted_return = np.zeros(E)
+        return self.obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, float, int]]]:
+        """Returns the observations, the (scaled) rewards, the ends of episodes and the finished episodes'
+        (env, return, length); on a reset step the reward is 0 and no episode ends."""
+        self.obs, reward, terminated, truncated, _ = self.env.step(actions)
+        valid = ~self.resetting
+        done = (np.asarray(terminated) | np.asarray(truncated)) & valid
+        reward = np.where(valid, reward, 0.0)
+        self.episode_return += reward
+        self.episode_length += valid
+        episodes = [(int(e), float(self.episode_return[e]), int(self.episode_length[e])) for e in np.flatnonzero(done)]
+        self.episode_return[done], self.episode_length[done] = 0.0, 0
+        if self.scale_rewards:
+            self.discounted_return[valid] = self.discounted_return[valid] * self.gamma + reward[valid]
+            self.return_rms.update(self.discounted_return[valid])
+            reward = np.clip(reward / np.sqrt(self.return_rms.var + 1e-8), -10, 10)
+            self.discounted_return[done] = 0.0
+        self.resetting = done
+        return self.obs, reward, done, episodes
+
+    def close(self) -> None:
+        close = getattr(self.env, "close", None)
+        if close is not None:
+            close()
+
+
+def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = False) -> EnvPoolVector:
+    """num_envs envs of the game on num_levels levels from start_level (0: the full distribution); env i
+    has the seed seed + i."""
+    try:
+        import envpool
+    except ModuleNotFoundError:
+        raise UsageError("ProcGen needs EnvPool: pip install envpool (with uv: uv run --extra procgen ...)") from None
+    task_id = f"{args.env_id.capitalize()}{args.distribution_mode.capitalize()}-v0"
+    try:
+        env = envpool.make_gymnasium(
+            task_id,
+            num_envs=args.num_envs,
+            seed=seed,
+            num_levels=num_levels,
+            start_level=args.start_level if num_levels else 0,
+        )
+    except ImportError as e:
+        if "libQt5" in str(e):
+            raise UsageError(
+                f"EnvPool's ProcGen needs the Qt 5 runtime ({e}); on Debian or Ubuntu: apt-get install libqt5gui5"
+            ) from None
+        raise UsageError(f"cannot make environment {task_id!r}: {type(e).__name__}: {e}") from None
+    return EnvPoolVector(env, args.num_envs, args.gamma, scale_rewards)
+
+
+def close_envs(*vector_envs: EnvPoolVector | None) -> None:
+    for envs in vector_envs:
+        if envs is not None:
+            envs.close()
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def env_statistics(envs: EnvPoolVector, args: Args) -> dict:
+    """The running statistics of the reward scaling."""
+    rms = envs.return_rms
+    return {"return_rms": {"mean": rms.mean, "var": rms.var, "count": rms.count}} if args.norm_reward else {}
+
+
+def set_env_statistics(envs: EnvPoolVector, stats: dict) -> None:
+    if "return_rms" in stats:
+        for name, value in stats["return_rms"].items():
+            setattr(envs.return_rms, name, value)
+
+
+def save_checkpoint(
+    path: Path,
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    envs: EnvPoolVector,
+    args: Args,
+    global_step: int,
+    iteration: int,
+) -> None:
+    """Write atomically: a run killed while saving keeps its previous checkpoint."""
+    state = {
+        "script": SCRIPT,
+        "args": dataclasses.asdict(args),
+        "agent": agent.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "env_statistics": env_statistics(envs, args),
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        },
+        "global_step": global_step,
+        "iteration": iteration,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: EnvPoolVector) -> None:
+    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
+    agent.load_state_dict(state["agent"])
+    set_env_statistics(envs, state["env_statistics"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        random.setstate(state["rng"]["python"])
+        np.random.set_state(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if torch.cuda.is_available() and state["rng"]["cuda"]:
+            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+
+
+def load_checkpoint(path: str) -> tuple[Path, dict]:
+    """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
+    p = Path(path)
+    if p.is_dir():
+        p = next((p / name for name in ("checkpoint.pt", "model.pt") if (p / name).exists()), p / "checkpoint.pt")
+    if not p.is_file():
+        raise UsageError(f"--resume {path}: no checkpoint found")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("script") != SCRIPT:
+        other = state.get("script") if isinstance(state, dict) else None
+        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    return p, state
+
+
+# ---------------------------------------------------------------- runs
+
+
+def select_device(args: Args) -> torch.device:
+    if args.cuda and torch.cuda.is_available():
+        return torch.device("cuda")
+    if args.cuda and "--cuda" in sys.argv:
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
+    return torch.device("cpu")
+
+
+def new_run_name(args: Args) -> str:
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder."""
+    stamp = int(time.time())
+    while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
+        stamp += 1
+    return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+
+
+class StopRequest:
+    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
+
+    A second signal a second or more later stops at once; one sooner is the same request delivered twice
+    (a launcher such as `uv run` forwards the signal that the process group already received).
+    """
+
+    def __init__(self):
+        self.requested_at = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
+    def _handle(self, signum, frame):
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
+                file=sys.stderr,
+                flush=True,
+            )
+        elif time.monotonic() - self.requested_at > 1.0:
+            raise KeyboardInterrupt
+
+
+class Progress:
+    """A progress bar on a terminal, otherwise one plain line per iteration; also measures the SPS.
+
+    The SPS counts from the end of the first iteration of this invocation, which includes torch.compile's
+    compilation: it is the speed of training, not of start-up.
+    """
+
+    def __init__(self, args: Args, num_iterations: int, global_step: int):
+        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
+        self.returns = collections.deque(maxlen=20)
+        self.start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.announced = False  # the expected time has been printed
+        self.bar = None
+        if args.progress:
+            self.bar = tqdm(
+                total=self.total_steps,
+                initial=global_step,
+                unit="step",
+                dynamic_ncols=True,
+                file=sys.stdout,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
+            )
+
+    def print(self, message: str) -> None:
+        if self.bar is not None:
+            self.bar.write(message)
+        else:
+            print(message, flush=True)
+
+    def episode(self, episodic_return: float) -> None:
+        self.returns.append(episodic_return)
+
+    def iteration(self, iteration: int, global_step: int) -> int | None:
+        """Show the end of an iteration; returns the SPS so far (None after the first iteration)."""
+        now, sps, eta = time.time(), None, "n/a"
+        if self.start is None:
+            self.start = (now, global_step)
+        else:
+            sps = int((global_step - self.start[1]) / (now - self.start[0]))
+            eta = str(datetime.timedelta(seconds=(self.total_steps - global_step) // max(sps, 1)))
+            if not self.announced and global_step < self.total_steps:
+                self.announced = True
+                self.print(f"{sps} SPS: about {eta} for the remaining {self.total_steps - global_step:,} steps")
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        if self.bar is not None:
+            self.bar.update(global_step - self.bar.n)
+            self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        else:
+            print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}",
+                flush=True,
+            )
+        return sps
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
+    """One line before training: what runs, where its logs go, and how."""
+    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+    print(
+        f"{SCRIPT}.py: {args.env_id} for {args.total_timesteps:,} steps | exp_name {args.exp_name} | "
+        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
+        f"compile {'on' if compiled else 'off'}",
+        flush=True,
+    )
+    if checkpoint is not None:
+        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
+
+
+def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
+
+    A resumed run continues the line from the learning rate of its last iteration, so a larger
+    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
+    """
+    start_iteration, start_lr = 1, args.learning_rate
+    if checkpoint is not None and checkpoint["iteration"] > 0:
+        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
+    return lambda iteration: start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
+
+
+def explained_variance(batch: Batch) -> float:
+    """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
+    var_returns = np.var(batch.returns)
+    return np.nan if var_returns == 0 else float(1 - np.var(batch.returns - batch.values) / var_returns)
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main(parse_args()))
+    except UsageError as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except Diverged as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(3)
+    except KeyboardInterrupt:
+        print(f"{SCRIPT}.py: interrupted; the last checkpoint written is kept", file=sys.stderr)
+        sys.exit(130)
