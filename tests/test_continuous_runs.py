@@ -124,19 +124,25 @@ OWN_BAD_INPUTS = {
         (["--dropout-rate", "1.0"], "--dropout-rate must be in [0, 1), got 1.0"),
     ],
 }
-CASES = [("vsop_continuous", flags, message) for flags, message in BAD_INPUTS] + [
+# each kind of failure once as a real process (exit code, one line on stderr); every case in-process below
+IN_A_PROCESS = {("--env-id", "Hopperr-v4"), ("--env-id", "CartPole-v1"), ("--num-minibatches", "3"),
+                ("--config", "typo.toml"), ("--resume", "other.pt"), ("--eval-only",)}  # fmt: skip
+CASES = [("vsop_continuous", flags, message) for flags, message in BAD_INPUTS if tuple(flags) in IN_A_PROCESS] + [
     (script, flags, message) for script, cases in OWN_BAD_INPUTS.items() for flags, message in cases
 ]
 
 
+def write_bad_inputs(folder, script):
+    (folder / "bad.toml").write_text("num_steps = = 3\n")
+    (folder / "typo.toml").write_text("learnig_rate = 1e-3\n")
+    (folder / "wrongtype.toml").write_text('num_steps = "2048"\n')
+    other = "ppo_continuous" if script == "vsop_continuous" else "vsop_continuous"
+    torch.save({"script": other}, folder / "other.pt")
+
+
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{s} {' '.join(f)}" for s, f, _ in CASES])
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path, script, flags, message):
-    (tmp_path / "bad.toml").write_text("num_steps = = 3\n")
-    (tmp_path / "typo.toml").write_text("learnig_rate = 1e-3\n")
-    (tmp_path / "wrongtype.toml").write_text('num_steps = "2048"\n')
-    torch.save(
-        {"script": "ppo_continuous" if script == "vsop_continuous" else "vsop_continuous"}, tmp_path / "other.pt"
-    )
+    write_bad_inputs(tmp_path, script)
     result = run_script(script, "--env-id", "Hopper-v4", *flags, "--no-cuda", cwd=tmp_path)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.splitlines()
@@ -146,6 +152,17 @@ def test_bad_input_is_one_line_and_exit_code_2(tmp_path, script, flags, message)
     (line,) = lines  # one line, and nothing else on stderr
     assert line.startswith(f"{script}.py: error: ") and message in line
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+@pytest.mark.parametrize("flags, message", BAD_INPUTS, ids=[" ".join(f) for f, _ in BAD_INPUTS])
+def test_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypatch, flags, message):
+    """Every case through the script's own parse_args and main, which the process above turns into one line."""
+    write_bad_inputs(tmp_path, "vsop_continuous")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(vsop.UsageError) as error:
+        vsop.main(vsop.parse_args(["--env-id", "Hopper-v4", *flags, "--no-cuda"]))
+    assert message in str(error.value) and "\n" not in str(error.value)
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
