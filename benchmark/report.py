@@ -11,7 +11,9 @@ that collects ad-hoc runs too.  A run folder is named
 `{env_id}__{exp_name}__{seed}__{time}` and holds the tensorboard event files
 of one training run, read as one (a resumed run's files together, with what
 its purge step hides left out); its `charts/episodic_return` scalars (one
-point per finished episode, at its global step) are what this tool reads, and
+point per finished episode, at its global step; `--return-tag` picks another,
+e.g. `test/episodic_return`, the test levels of the ProcGen scripts, so that
+train and test returns are two reports) are what this tool reads, and
 the last step it logged any scalar at (evaluations aside) is how long it ran.
 Folders that are malformed (a name that does not parse, unreadable or empty
 event files, no episodic returns) are skipped with a warning naming them, and
@@ -458,6 +460,12 @@ def parse_args(argv: list[str]):
     p.add_argument("--poi-reps", type=int, default=2000, help="bootstrap resamples for the probability of improvement")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap")
     p.add_argument("--overwrite", action="store_true", help="replace existing files in --out")
+    p.add_argument(
+        "--return-tag",
+        default=RETURN_TAG,
+        help="the scalar of episodic returns to report, e.g. test/episodic_return for ProcGen's test levels "
+        f"(default: {RETURN_TAG})",
+    )
     args = p.parse_args(argv)
     for flag in ("last_n", "num_points", "smooth", "reps", "poi_reps"):
         if getattr(args, flag) < 1:
@@ -759,9 +767,11 @@ def main(argv: list[str] | None = None) -> int:
 
     matplotlib.use("Agg")
 
-    data, exps = select(group(deduplicate(discover(args.paths))), args)
+    data, exps = select(group(deduplicate(discover(args.paths, args.return_tag))), args)
     if not data:
-        raise UsageError("no runs with episodic returns found under " + ", ".join(map(str, args.paths)))
+        raise UsageError(
+            f"no runs with episodic returns ({args.return_tag}) found under " + ", ".join(map(str, args.paths))
+        )
     envs = list(data)
     shared: list[str] = []
     if args.compare:

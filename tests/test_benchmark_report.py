@@ -400,3 +400,27 @@ def test_bad_input_exit_2(tmp_path, capsys):
     assert report.main([str(tmp_path / "empty"), "--out", str(tmp_path / "o"), "--smooth", "0"]) == 2
     assert capsys.readouterr().err == "error: --smooth must be at least 1\n"
     assert not (tmp_path / "o").exists()
+
+
+def test_return_tag_reports_test_returns_apart_from_training_returns(tmp_path):
+    """ProcGen runs log training episodes as charts/ and test-level episodes as test/: --return-tag picks one."""
+    runs = tmp_path / "runs"
+    for seed in SEEDS:
+        folder = write_run(runs, "starpilot", "alpha", seed, returns_of("Hopper-v4", "alpha", seed))
+        with SummaryWriter(str(folder)) as writer:
+            for i, r in enumerate(returns_of("Hopper-v4", "alpha", seed)):
+                writer.add_scalar("test/episodic_return", float(r) / 2, (i + 1) * STEP)
+    refs = tmp_path / "refs.csv"
+    write_refs(refs, {"starpilot": (2.5, 64.0)})
+    common = ["--last-n", str(LAST_N), "--reference", str(refs), "--reps", str(REPS), "--poi-reps", str(POI_REPS)]
+    finals = {}
+    for tag in ("charts/episodic_return", "test/episodic_return"):
+        out = tmp_path / tag.split("/")[0]
+        rc, _, err = run_report([str(runs), "--out", str(out), "--return-tag", tag, *common])
+        assert rc == 0, err
+        finals[tag] = [float(r["final_score"]) for r in read_csv(out / "final_scores_per_seed.csv")]
+    expected = sorted(final("Hopper-v4", "alpha", s) for s in SEEDS)
+    assert sorted(finals["charts/episodic_return"]) == pytest.approx(expected)
+    assert sorted(finals["test/episodic_return"]) == pytest.approx([x / 2 for x in expected])
+    rc, _, err = run_report([str(runs), "--out", str(tmp_path / "x"), "--return-tag", "nope/episodic_return"])
+    assert rc == 2 and "no runs with episodic returns (nope/episodic_return)" in err
