@@ -296,3 +296,21 @@ def test_unknown_game_is_one_line_and_exit_code_2(tmp_path, name):
     assert result.stderr.strip().splitlines() == [
         f"{name}.py: error: unknown game 'pong'; --env-id is one of " + ", ".join(vsop.GAMES)
     ]
+
+
+def test_procgen_preset_grid(tmp_path):
+    """benchmark/procgen.sh: 16 games x VSOP and PPO x 3 seeds at 25M steps, flags after `--` appended."""
+    import os
+    import subprocess
+    import sys
+
+    cmd = ["bash", str(ROOT / "benchmark" / "procgen.sh"), "--dry-run", "--cwd", str(tmp_path), "--", "--no-cuda"]
+    result = subprocess.run(
+        cmd, capture_output=True, text=True, env={**os.environ, "PYTHON": sys.executable}, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    commands = [line for line in result.stdout.splitlines() if line.startswith("(cd ")]
+    assert "96 runs in the grid" in result.stdout and len(commands) == 96
+    assert {c.split("--env-id ")[1].split()[0] for c in commands} == set(vsop.GAMES)
+    assert {c.split("--exp-name ")[1].split()[0] for c in commands} == {"vsop_procgen", "ppo_procgen"}
+    assert all(c.endswith("--total-timesteps 25000000 --no-cuda)") for c in commands)
