@@ -235,6 +235,23 @@ def test_the_test_envs_never_feed_the_batch_and_act_in_eval_mode():
     assert {length for kind, length in reports if kind == "charts"} == {2, 4}
 
 
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_same_seed_same_rollout_and_update_on_the_cpu(name):
+    script = SCRIPTS[name]
+    args = make_args(script, num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1)
+    params = []
+    for _ in range(2):
+        torch.manual_seed(5)
+        agent = script.Agent(15, args)
+        optimizer = script.make_optimizer(agent, args)
+        batch = script.rollout_and_advantages(
+            agent, fake_envs(script, [3, 4]), None, args, torch.device("cpu"), lambda *e: None
+        )
+        script.update(agent, optimizer, batch, args, 1)
+        params.append(torch.cat([p.detach().flatten() for p in agent.parameters()]))
+    assert torch.equal(params[0], params[1])
+
+
 def test_reward_scaling_by_the_running_std_of_the_discounted_return():
     envs = fake_envs(vsop, [2, 3], scale_rewards=True, gamma=0.9)
     returns, rms = np.zeros(2), vsop.RunningMeanStd()
@@ -287,6 +304,13 @@ def test_two_iterations_write_every_tag(tmp_path, name):
     assert "histograms/advantages" in histogram_tags(run_dir)
     assert all(length > 0 for _, length in tags["test/episodic_length"])
     assert (run_dir / "checkpoint.pt").exists()
+    if name == "ppo_procgen":  # --resume continues the run: a longer budget, one iteration more
+        result = run_script(name, "--resume", str(run_dir), "--total-timesteps", "384", cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        assert f"resuming {run_dir} at global_step=256" in result.stdout
+        assert [step for step, _ in scalars(run_dir)["losses/value_loss"]] == [128, 256, 384]
+        other = run_script("vsop_procgen", "--resume", str(run_dir), cwd=tmp_path)
+        assert other.returncode == 2 and "a checkpoint of ppo_procgen, not of vsop_procgen" in other.stderr
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
