@@ -178,6 +178,13 @@ def test_sps_vs_sb3_times_the_family_against_sb3(tmp_path: Path, monkeypatch, ca
     monkeypatch.setattr(sps_vs_sb3, "ROOT", tmp_path)
     monkeypatch.setattr(sps_vs_sb3, "VSOP", tmp_path / "vsop_continuous.py")
     monkeypatch.setattr(sps_vs_sb3, "SB3_PPO", tmp_path / "sb3_ppo.py")
+    # the stand-in plays SB3's part, so the test needs no stable-baselines3 (the optional sb3 extra)
+    find_spec = sps_vs_sb3.importlib.util.find_spec
+    monkeypatch.setattr(
+        sps_vs_sb3.importlib.util,
+        "find_spec",
+        lambda name: object() if name == "stable_baselines3" else find_spec(name),
+    )
     (tmp_path / "elsewhere").mkdir()
     monkeypatch.chdir(tmp_path / "elsewhere")  # script names are looked up at the (stand-in) repository root
     rc = sps_vs_sb3.main(["--env-id", "Toy-v0", "--repeats", "2", "--total-timesteps", "1000"])
