@@ -22,6 +22,7 @@ import copy
 import dataclasses
 import datetime
 import difflib
+import functools
 import importlib.util
 import math
 import multiprocessing
@@ -83,9 +84,12 @@ class Args:
     )
     """show a progress bar; plain log lines otherwise"""
 
+    log_every: int = 256
+    """log the losses, learning rate and SPS and show the progress every this many steps (and at the end)"""
+
     # Checkpoints and evaluation
-    checkpoint_every: int = 10
-    """write runs/{run_name}/checkpoint.pt every this many iterations (0 disables)"""
+    checkpoint_every: int = 20480
+    """write runs/{run_name}/checkpoint.pt every this many steps (and at the end; 0 disables)"""
     resume: str | None = None
     """continue the run of this checkpoint (the file or its run folder)"""
     save_model: bool = False
@@ -660,33 +664,42 @@ def main(args: Args) -> int:
         progress.episode(episodic_return)
 
     next_obs, _ = envs.reset(seed=args.seed + start_iteration - 1)
+    # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
+    last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, start_iteration - 1))
     try:
         for iteration in range(start_iteration, num_iterations + 1):
-            # the last finite state, restored if this iteration diverges
-            last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
             if args.anneal_lr:
-                optimizer.param_groups[0]["lr"] = lr_at(iteration)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_at(iteration)
             batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device, on_episode)
             global_step += batch_size
             stats = update(agent, optimizer, batch, args, iteration, loss_fn)
-            if not all(torch.isfinite(p).all() for p in agent.parameters()):
-                raise Diverged(f"non-finite parameters at iteration {iteration}")
-
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-            for name, value in stats.items():
-                writer.add_scalar(f"losses/{name}", value.item(), global_step)
-            writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
-            for name, values in advantage_histograms(batch).items():
-                writer.add_histogram(f"histograms/{name}", values, global_step)
-            sps = progress.iteration(iteration, global_step)
-            if sps is not None:
-                writer.add_scalar("charts/SPS", sps, global_step)
 
             stopping = stop.requested and iteration < num_iterations
+            # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
+            # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
+            paced = stopping or iteration == num_iterations or reached(args.log_every, global_step, batch_size)
+            sps = progress.iteration(iteration, global_step, show=paced)
+            if paced:
+                if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                    raise Diverged(f"non-finite parameters at iteration {iteration}")
+                last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, iteration))
+                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+                for name, value in stats.items():
+                    writer.add_scalar(f"losses/{name}", value.item(), global_step)
+                writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
+                for name, values in advantage_histograms(batch).items():
+                    writer.add_histogram(f"histograms/{name}", values, global_step)
+                if sps is not None:
+                    writer.add_scalar("charts/SPS", sps, global_step)
+
             if stopping or (
-                args.checkpoint_every and (iteration % args.checkpoint_every == 0 or iteration == num_iterations)
+                args.checkpoint_every
+                and (iteration == num_iterations or reached(args.checkpoint_every, global_step, batch_size))
             ):
-                save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
+                save_checkpoint(
+                    checkpoint_path, agent, optimizer, env_statistics(envs, args), args, global_step, iteration
+                )
             if stopping:
                 progress.print(
                     f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
@@ -697,27 +710,15 @@ def main(args: Args) -> int:
     except Diverged as e:
         agent.load_state_dict(last_finite[0])
         optimizer.load_state_dict(last_finite[1])
-        save_checkpoint(checkpoint_path, agent, optimizer, envs, args, last_finite[2], iteration - 1)
+        save_checkpoint(
+            checkpoint_path, agent, optimizer, env_statistics(envs, args), args, last_finite[2], last_finite[3]
+        )
         raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
     finally:
         progress.close()
         writer.close()
         envs.close()
-
-    if args.save_model:
-        torch.save(
-            {
-                "script": SCRIPT,
-                "args": dataclasses.asdict(args),
-                "agent": agent.state_dict(),
-                "env_statistics": env_stats,
-                "global_step": global_step,
-            },
-            run_dir / "model.pt",
-        )
-        print(f"model saved to {run_dir / 'model.pt'}")
-    if args.eval_episodes:
-        run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
+    save_and_evaluate(agent, args, run_name, run_dir, env_stats, device, global_step)
     return 0
 
 
@@ -834,6 +835,8 @@ def validate_args(args: Args) -> None:
     for name in ("gamma", "gae_lambda"):
         if not 0 <= getattr(args, name) <= 1:
             raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.log_every <= 0:
+        raise UsageError(f"--log-every must be positive, got {args.log_every}")
     if args.checkpoint_every < 0 or args.eval_episodes < 0:
         raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
     batch_size = args.num_envs * args.num_steps
@@ -986,18 +989,19 @@ def save_checkpoint(
     path: Path,
     agent: Agent,
     optimizer: torch.optim.Optimizer,
-    envs: gym.vector.VectorEnv,
+    env_stats: dict,
     args: Args,
     global_step: int,
     iteration: int,
 ) -> None:
-    """Write atomically: a run killed while saving keeps its previous checkpoint."""
+    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
+    statistics of every env (env_statistics)."""
     state = {
         "script": SCRIPT,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
         "optimizer": optimizer.state_dict(),
-        "env_statistics": env_statistics(envs, args),
+        "env_statistics": env_stats,
         "rng": {
             "python": random.getstate(),
             "numpy": np.random.get_state(),
@@ -1101,7 +1105,7 @@ class StopRequest:
 
 
 class Progress:
-    """A progress bar on a terminal, otherwise one plain line per iteration; also measures the SPS.
+    """A progress bar on a terminal, otherwise one plain line every log_every steps; also measures the SPS.
 
     The SPS counts from the end of the first iteration of this invocation, which includes torch.compile's
     compilation: it is the speed of training, not of start-up.
@@ -1132,17 +1136,19 @@ class Progress:
     def episode(self, episodic_return: float) -> None:
         self.returns.append(episodic_return)
 
-    def iteration(self, iteration: int, global_step: int) -> int | None:
-        """Show the end of an iteration; returns the SPS so far (None after the first iteration)."""
+    def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
+        """The end of an iteration, shown if show; returns the SPS so far if shown (None after the first iteration)."""
         now, sps, eta = time.time(), None, "n/a"
         if self.start is None:
             self.start = (now, global_step)
-        else:
+        elif show:
             sps = int((global_step - self.start[1]) / (now - self.start[0]))
             eta = str(datetime.timedelta(seconds=(self.total_steps - global_step) // max(sps, 1)))
             if not self.announced and global_step < self.total_steps:
                 self.announced = True
                 self.print(f"{sps} SPS: about {eta} for the remaining {self.total_steps - global_step:,} steps")
+        if not show:
+            return None
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         if self.bar is not None:
             self.bar.update(global_step - self.bar.n)
@@ -1158,6 +1164,12 @@ class Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+def reached(every: int, global_step: int, steps: int) -> bool:
+    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): logs and
+    checkpoints are paced in steps, whatever the number of steps an iteration takes."""
+    return every > 0 and global_step // every > (global_step - steps) // every
 
 
 def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
@@ -1182,7 +1194,13 @@ def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimi
     start_iteration, start_lr = 1, args.learning_rate
     if checkpoint is not None and checkpoint["iteration"] > 0:
         start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
-    return lambda iteration: start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
+    # a partial, not a lambda: it can be sent to another process
+    return functools.partial(linear_lr, start_lr, start_iteration, num_iterations)
+
+
+def linear_lr(start_lr: float, start_iteration: int, num_iterations: int, iteration: int) -> float:
+    """The line from start_lr at start_iteration to 0 just after num_iterations, at iteration."""
+    return start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
 
 
 def explained_variance(batch: Batch) -> float:
@@ -1215,6 +1233,26 @@ def evaluate(
                 returns.append(float(infos["final_info"]["episode"]["r"][0]))
     envs.close()
     return returns
+
+
+def save_and_evaluate(
+    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
+) -> None:
+    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
+    if args.save_model:
+        torch.save(
+            {
+                "script": SCRIPT,
+                "args": dataclasses.asdict(args),
+                "agent": agent.state_dict(),
+                "env_statistics": env_stats,
+                "global_step": global_step,
+            },
+            run_dir / "model.pt",
+        )
+        print(f"model saved to {run_dir / 'model.pt'}")
+    if args.eval_episodes:
+        run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
 
 
 def run_evaluation(

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The paper's Table 2 ablation: VSOP and its three ablations (no spectral norm,
-# no Thompson sampling, no ReLU on the advantages) on the Gymnasium MuJoCo suite,
-# 10 seeds, 3M steps each, through benchmark/run.py (4 x 11 x 10 = 440 runs).
+# no Thompson sampling, no ReLU on the advantages), and the all-actions column
+# (rmpg_continuous.py with configs/mujoco/rmpg.toml), on the Gymnasium MuJoCo suite,
+# 10 seeds, 3M steps each, through benchmark/run.py: two grids in one folder,
+# 4 x 11 x 10 = 440 VSOP runs, then 11 x 10 = 110 RMPG runs.
 #
 # Usage (from anywhere; runs land in grids/ablation/runs of the repository root unless --cwd says
 # otherwise; relative paths among the arguments are taken from the repository root):
@@ -14,7 +16,9 @@
 #   python benchmark/report.py grids/ablation/runs --out grids/ablation/report --compare vsop vsop_no_relu
 #
 # Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command
-# started again continues them and skips the finished ones.
+# started again continues them and skips the finished ones. The RMPG grid starts after the VSOP
+# grid unless that one was stopped (run.py's 130) or got bad input (2); the exit code is the
+# worse of the two (1 some runs failed, then 75 some were stopped from outside, then 0).
 #
 # Arguments before `--` go to run.py, those after it to every training run
 # (after this preset's --total-timesteps and --no-cuda, so they can override them).
@@ -44,13 +48,29 @@ for arg in "$@"; do
     fi
 done
 
-# shellcheck disable=SC2086  # ENV_IDS and SEEDS are word lists on purpose
-exec $PYTHON benchmark/run.py \
-    --cwd grids/ablation \
-    --scripts vsop_continuous.py \
+grid() {
+    # shellcheck disable=SC2086  # ENV_IDS and SEEDS are word lists on purpose
+    $PYTHON benchmark/run.py \
+        --cwd grids/ablation \
+        "$@" \
+        --env-ids $ENV_IDS \
+        --seeds $SEEDS \
+        ${tool_args[@]+"${tool_args[@]}"} \
+        -- --total-timesteps "$TOTAL_TIMESTEPS" --no-cuda ${run_args[@]+"${run_args[@]}"}
+}
+
+status=0
+grid --scripts vsop_continuous.py \
     --configs configs/mujoco/vsop.toml configs/mujoco/vsop_no_spectral.toml \
-              configs/mujoco/vsop_no_thompson.toml configs/mujoco/vsop_no_relu.toml \
-    --env-ids $ENV_IDS \
-    --seeds $SEEDS \
-    ${tool_args[@]+"${tool_args[@]}"} \
-    -- --total-timesteps "$TOTAL_TIMESTEPS" --no-cuda ${run_args[@]+"${run_args[@]}"}
+              configs/mujoco/vsop_no_thompson.toml configs/mujoco/vsop_no_relu.toml || status=$?
+if [[ $status == 130 || $status == 2 ]]; then
+    exit "$status"
+fi
+rmpg_status=0
+grid --scripts rmpg_continuous.py --configs configs/mujoco/rmpg.toml || rmpg_status=$?
+for code in 130 2 1 75; do
+    if [[ $status == "$code" || $rmpg_status == "$code" ]]; then
+        exit "$code"
+    fi
+done
+exit $(( status > rmpg_status ? status : rmpg_status ))

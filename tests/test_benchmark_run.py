@@ -453,17 +453,21 @@ def test_ablation_preset_grid(tmp_path: Path):
         cmd = ["bash", str(ROOT / "benchmark" / "ablation.sh"), "--dry-run", *args]
         result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
         assert result.returncode == 0, result.stderr
-        assert "440 runs in the grid" in result.stdout
+        # Table 2: VSOP and its three ablations, then the all-actions column (RMPG), as two grids
+        assert "440 runs in the grid" in result.stdout and "110 runs in the grid" in result.stdout
         return [line for line in result.stdout.splitlines() if line.startswith("(cd ")]
 
     commands = dry("--cwd", str(tmp_path), "--", "--num-envs", "2")
-    assert len(commands) == 4 * 11 * 10
+    assert len(commands) == 5 * 11 * 10
     assert {c.split("--exp-name ")[1].split()[0] for c in commands} == {
         "vsop",
         "vsop_no_spectral",
         "vsop_no_thompson",
         "vsop_no_relu",
+        "rmpg",
     }
+    rmpg = [c for c in commands if "--exp-name rmpg " in c]
+    assert len(rmpg) == 110 and all("rmpg_continuous.py" in c and "configs/mujoco/rmpg.toml" in c for c in rmpg)
     assert len({c.split("--env-id ")[1].split()[0] for c in commands}) == 11
     # The preset's budget comes first, so flags after `--` are appended and can override it.
     assert all(c.endswith("--total-timesteps 3000000 --no-cuda --num-envs 2)") for c in commands)

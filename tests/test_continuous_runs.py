@@ -100,6 +100,7 @@ BAD_INPUTS = [
     (["--dropout-rate", "1.0"], "--dropout-rate must be in [0, 1), got 1.0"),
     (["--gamma", "1.5"], "--gamma must be in [0, 1], got 1.5"),
     (["--gae-lambda", "-0.1"], "--gae-lambda must be in [0, 1], got -0.1"),
+    (["--log-every", "0"], "--log-every must be positive, got 0"),
     (["--config", "missing.toml"], "config file not found: missing.toml"),
     (["--config", "."], "cannot read config file ."),
     (["--config", "bad.toml"], "malformed config file bad.toml"),
@@ -122,6 +123,17 @@ OWN_BAD_INPUTS = {
         (["--resume", "other.pt"], "--resume other.pt: a checkpoint of vsop_continuous, not of vsppo_continuous"),
         (["--clip-coef", "0"], "--clip-coef must be positive, got 0.0"),
         (["--dropout-rate", "1.0"], "--dropout-rate must be in [0, 1), got 1.0"),
+    ],
+    "a3c_continuous": [
+        (["--resume", "other.pt"], "--resume other.pt: a checkpoint of vsop_continuous, not of a3c_continuous"),
+        (["--num-workers", "0"], "--num-workers must be positive, got 0"),
+        (["--num-workers", "2", "--async-envs"], "--async-envs needs --num-workers 1"),
+        (["--dropout-rate", "0.1"], "Unrecognized options: --dropout-rate"),
+    ],
+    "rmpg_continuous": [
+        (["--resume", "other.pt"], "--resume other.pt: a checkpoint of vsop_continuous, not of rmpg_continuous"),
+        (["--mc-samples", "0"], "--mc-samples must be positive, got 0"),
+        (["--value-samples", "-1"], "--value-samples must be positive, got -1"),
     ],
 }
 # each kind of failure once as a real process (exit code, one line on stderr); every case in-process below
@@ -353,3 +365,30 @@ def test_progress_bar_or_plain_lines(tmp_path):
     assert_clean_exit(bar, 0)
     assert "512/512" in bar.stdout and "mean_return=" in bar.stdout and "iteration 2/2" not in bar.stdout
     assert "SPS=" in bar.stdout and "step/s" not in bar.stdout and "it/s" not in bar.stdout  # one speed, ours
+
+
+# the paper's Table 7 (classic control) columns
+TABLE_7 = {
+    "vsop": dict(num_envs=16, num_steps=64, learning_rate=8.5e-4, gae_lambda=0.58, num_minibatches=16),
+    "ppo": dict(num_envs=8, num_steps=8, learning_rate=1e-3, gae_lambda=0.54, num_minibatches=8, clip_coef=0.2),
+    "a3c": dict(num_envs=8, num_steps=4, learning_rate=5.5e-4, gae_lambda=0.13, num_minibatches=8),
+}
+TABLE_7["vsop"].update(update_epochs=8, max_grad_norm=1.9)
+TABLE_7["ppo"].update(update_epochs=3, max_grad_norm=3.4)
+TABLE_7["a3c"].update(update_epochs=1, max_grad_norm=3.8)
+
+
+@pytest.mark.parametrize("config", TABLE_7)
+def test_classic_control_presets_run_on_pendulum(tmp_path, config):
+    script = f"{config}_continuous"
+    path = ROOT / "configs" / "classic" / f"{config}.toml"
+    values = load_script(script).load_config(str(path))
+    common = dict(gamma=0.99, width=64, activation="tanh", ent_coef=0.01)
+    assert values == {**common, **TABLE_7[config]}
+    steps = 2 * values["num_envs"] * values["num_steps"]
+    flags = ["--config", str(path), "--env-id", "Pendulum-v1", "--total-timesteps", str(steps), *SHORT[-2:]]
+    result = run_script(script, *flags, "--no-compile", cwd=tmp_path)
+    assert_clean_exit(result, 0)
+    assert f"iteration 2/2, global_step={steps}" in result.stdout
+    (run_dir,) = run_dirs(tmp_path)
+    assert run_dir.name.startswith(f"Pendulum-v1__{config}__1__")  # the config's name is the exp name

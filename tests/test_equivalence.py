@@ -8,7 +8,8 @@ step, first layer then second; per rollout step: the action noise; then the crit
 samples; per epoch: the permutation, then per minibatch the actor's and the critic's masks), so that both
 compute one and the same iteration. The method's own choices are spelled out: the normalised weights of a
 rollout come from one power iteration at its start; every forward pass of the update does one power
-iteration.
+iteration. RMPG's two-phase update, which no other script shares, has a plain version of its own
+(plain_rmpg_update): an AdamW per network instead of one with a parameter group each.
 """
 
 import copy
@@ -116,6 +117,9 @@ def plain_losses(name, args, newlogprob, oldlogprob, entropy, newvalue, oldvalue
     if name == "vsop_continuous":
         pg_loss = -(F.relu(adv) * newlogprob).mean()
         v_loss = 0.5 * ((newvalue - ret) ** 2).mean()
+    elif name == "a3c_continuous":  # the plain advantage
+        pg_loss = -(adv * newlogprob).mean()
+        v_loss = 0.5 * ((newvalue - ret) ** 2).mean()
     else:  # PPO's clipped surrogate and value losses
         ratio = (newlogprob - oldlogprob).exp()
         if args.norm_adv:
@@ -169,6 +173,8 @@ def plain_iteration(name, script, agent, args, seed):
     if hasattr(args, "num_weight_decay"):
         decay = (1 - args.dropout_rate) / (2 * args.num_weight_decay)
         optimizer = torch.optim.AdamW(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, weight_decay=decay)
+    elif name == "a3c_continuous":
+        optimizer = torch.optim.RMSprop(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, alpha=0.99)
     else:
         optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps)
     b_obs, b_actions = obs.reshape(T * E, -1), actions.reshape(T * E, -1)
@@ -231,6 +237,8 @@ CASES = [
     ("vsppo_continuous", 2, False, {"norm_adv": True, "clip_vloss": True}),
     ("ppo_continuous", 1, True, {}),
     ("ppo_continuous", 2, False, {"norm_adv": False, "clip_vloss": False}),
+    ("a3c_continuous", 1, True, {}),
+    ("a3c_continuous", 2, False, {"ent_coef": 0.01}),
 ]
 
 
@@ -269,3 +277,90 @@ def test_optimised_iteration_equals_plain_iteration(name, num_envs, compile, ove
     for key in fast_state:  # weights, biases, log-std and the power-iteration vectors u, v
         assert torch.allclose(fast_state[key], plain_tensors[key].detach(), rtol=1e-4, atol=1e-6), key
     assert all(not torch.allclose(initial[n], fast_state[n]) for n in fast_state if n.endswith("weight"))  # it learned
+
+
+def plain_rmpg_update(agent, batch, args, low, high):
+    """rmpg_continuous.py's update written the obvious way: an AdamW per network, index gathers,
+    torch.distributions.Normal, per-network gradient clipping; the same order of random numbers (per critic
+    epoch the permutation; then the uniform actions, the policy's actions for V(s) one sample at a time; per
+    actor epoch the permutation)."""
+    decay = (1 - args.dropout_rate) / (2 * args.num_weight_decay)
+    critic_params = list(agent.critic.parameters())
+    actor_params = [*agent.actor_mean.parameters(), agent.actor_logstd]
+    critic_optimizer = torch.optim.AdamW(critic_params, lr=args.learning_rate, eps=args.adam_eps, weight_decay=decay)
+    actor_optimizer = torch.optim.AdamW(actor_params, lr=args.learning_rate, eps=args.adam_eps, weight_decay=decay)
+    obs, actions = batch.obs.reshape(-1, batch.obs.shape[-1]), batch.actions.reshape(-1, batch.actions.shape[-1])
+    returns = torch.tensor(batch.returns.reshape(-1), dtype=torch.float32)
+    n, k = obs.shape[0], args.mc_samples
+    minibatch_size = n // args.num_minibatches
+    agent.train()
+    for _ in range(args.update_epochs):
+        perm = torch.randperm(n)
+        for start in range(0, n, minibatch_size):
+            mb = perm[start : start + minibatch_size]
+            q = agent.critic(torch.cat([obs[mb], actions[mb]], 1)).squeeze(-1)
+            loss = args.vf_coef * 0.5 * ((q - returns[mb]) ** 2).mean()
+            critic_optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(critic_params, args.max_grad_norm)
+            critic_optimizer.step()
+    with torch.no_grad():
+        uniform = low + (high - low) * torch.rand(n, k, low.shape[0])
+        mean, std = agent.actor_mean(obs), agent.actor_logstd.exp()
+        value = torch.zeros(n)
+        for _ in range(k):
+            value += agent.critic(torch.cat([obs, mean + std * torch.randn_like(mean)], 1)).squeeze(-1) / k
+        q = torch.stack([agent.critic(torch.cat([obs, uniform[:, i]], 1)).squeeze(-1) for i in range(k)], 1)
+        advantages = q - value[:, None]
+    volume = torch.prod(high - low)
+    for _ in range(args.update_epochs):
+        perm = torch.randperm(n)
+        for start in range(0, n, minibatch_size):
+            mb = perm[start : start + minibatch_size]
+            dist = torch.distributions.Normal(agent.actor_mean(obs[mb]).unsqueeze(1), agent.actor_logstd.exp())
+            density = dist.log_prob(uniform[mb]).sum(-1).exp()
+            pg_loss = -volume * (F.relu(advantages[mb]) * density).mean()
+            loss = pg_loss - args.ent_coef * dist.entropy().sum(-1).mean()
+            actor_optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(actor_params, args.max_grad_norm)
+            actor_optimizer.step()
+    return pg_loss.item()
+
+
+@pytest.mark.parametrize("compile", [False, True])
+def test_rmpg_update_equals_plain_update(compile):
+    if compile and shutil.which(os.environ.get("CXX", "g++")) is None:
+        pytest.skip("torch.compile on the CPU needs a C++ compiler")
+    script = load_script("rmpg_continuous")
+    args = dataclasses.replace(
+        script.Args(progress=False, cuda=False),
+        env_id="Hopper-v4",
+        num_steps=64,
+        num_minibatches=4,
+        update_epochs=2,
+        mc_samples=16,
+        value_samples=8,
+        ent_coef=0.01,
+        compile=compile,
+    )
+    torch.manual_seed(3)
+    agent = script.Agent(11, 3, args)
+    envs = script.make_envs(args, 1)
+    next_obs, _ = envs.reset(seed=5)
+    batch, _ = script.rollout_and_advantages(agent, envs, next_obs, args, torch.device("cpu"), lambda *episode: None)
+    envs.close()
+    plain_agent, initial = copy.deepcopy(agent), copy.deepcopy(agent.state_dict())
+
+    torch.manual_seed(11)
+    optimizer = script.make_optimizer(agent, args)
+    stats = script.update(agent, optimizer, batch, args, 1, script.compile_loss(args, torch.device("cpu")))
+    torch.manual_seed(11)
+    low, high = (torch.as_tensor(b, dtype=torch.float32) for b in script.action_box("Hopper-v4"))
+    pg_loss = plain_rmpg_update(plain_agent, batch, args, low, high)
+
+    assert stats["policy_loss"].item() == pytest.approx(pg_loss, rel=1e-4, abs=1e-7)
+    fast, plain = agent.state_dict(), plain_agent.state_dict()
+    for key in fast:
+        assert torch.allclose(fast[key], plain[key], rtol=1e-4, atol=1e-6), key
+    assert all(not torch.allclose(initial[n], fast[n]) for n in fast if n.endswith("weight"))  # both networks learned

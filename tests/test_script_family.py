@@ -3,11 +3,14 @@
 Each script is parsed with ast; every top-level function, class and assignment is compared, by name, with
 the same name in the other scripts of its family, the script's own name aside (e.g. `ppo_continuous` in a
 usage line). A name may differ only if ALGORITHM_SPECIFIC says why. The rule is derived from the files, so a
-new script of a family is covered without editing this test.
+new script of a family is covered without editing this test. A name that all but a few scripts share may
+differ in those few if SCRIPT_SPECIFIC names them and says why; the others still have to agree, and a
+version that ADDS_LINES_ONLY names may only add lines to the one they share.
 """
 
 import ast
 import dataclasses
+import difflib
 from pathlib import Path
 
 import pytest
@@ -32,6 +35,13 @@ FAMILY_SPECIFIC = {
     "continuous": {},
     "procgen": {"torso": "the IMPALA CNN, or with consistent dropout and a spectrally normalised dense layer"},
 }
+# names that the scripts share except the ones named here, and why those differ
+SCRIPT_SPECIFIC = {
+    "Agent": {"rmpg_continuous.py": "a critic Q(s, a) of observation and action, and V(s) as its mean over pi"},
+    "main": {"a3c_continuous.py": "hands the training to the asynchronous workers under --num-workers N > 1"},
+}
+# (name, script) of SCRIPT_SPECIFIC whose version is the shared one with lines added, and nothing else changed
+ADDS_LINES_ONLY = {("main", "a3c_continuous.py")}
 BANNER = "# Plumbing:"
 
 
@@ -75,15 +85,27 @@ def differences(scripts: list[Path], specific: dict[str, str] | None = None) -> 
     names = sorted({name for d in defs.values() for name in d})
     report = []
     for name in names:
-        holders = [script for script, d in defs.items() if name in d]
-        if len(holders) < 2 or name in ALGORITHM_SPECIFIC or name in (specific or {}):
+        own = {script for script in SCRIPT_SPECIFIC.get(name, {}) if name in defs.get(script, {})}
+        holders = [script for script, d in defs.items() if name in d and script not in own]
+        if len(holders) + len(own) < 2 or not holders or name in ALGORITHM_SPECIFIC or name in (specific or {}):
             continue
         variants: dict[str, list[str]] = {}
         for script in holders:
             variants.setdefault(defs[script][name], []).append(script)
         if len(variants) > 1:
             report.append(f"{name} differs: " + " | ".join(", ".join(group) for group in variants.values()))
+            continue
+        (shared,) = variants
+        for script in own:
+            if (name, script) in ADDS_LINES_ONLY and not only_adds_lines(shared, defs[script][name]):
+                report.append(f"{name} of {script} changes lines of the shared {name}, not only adds some")
     return report
+
+
+def only_adds_lines(shared: str, version: str) -> bool:
+    """Whether version is shared with lines inserted and none changed or removed."""
+    matcher = difflib.SequenceMatcher(None, shared.splitlines(), version.splitlines(), autojunk=False)
+    return all(tag in ("equal", "insert") for tag, *_ in matcher.get_opcodes())
 
 
 @pytest.mark.parametrize("family", [f for f, scripts in FAMILIES.items() if len(scripts) >= 2])
@@ -105,6 +127,29 @@ def test_layout_args_algorithm_main_then_plumbing(family):
     # every script of a family has the same plumbing, in the same order
     orders = {path.name: plumbing_names(path) for path in FAMILIES[family]}
     assert len({tuple(order) for order in orders.values()}) == 1, orders
+
+
+def test_script_specific_names_are_defined_and_differ_where_they_say():
+    """Every exception names a script of a family that defines the name, and is needed: that version differs."""
+    scripts = {path.name: definitions(path) for paths in FAMILIES.values() for path in paths}
+    for name, own in SCRIPT_SPECIFIC.items():
+        assert name not in ALGORITHM_SPECIFIC, name
+        for script, reason in own.items():
+            assert name in scripts[script] and reason, (name, script)
+            others = {d[name] for other, d in scripts.items() if other not in own and name in d}
+            assert scripts[script][name] not in others, f"{name} of {script} is the shared one: drop the exception"
+    assert ADDS_LINES_ONLY <= {(name, script) for name, own in SCRIPT_SPECIFIC.items() for script in own}
+
+
+def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
+    """main of a3c_continuous.py may add lines to the shared main; changing one of the shared lines is reported."""
+    template, a3c = ROOT / "vsop_continuous.py", ROOT / "a3c_continuous.py"
+    assert differences([template, a3c]) == []
+    changed = tmp_path / "a3c_continuous.py"
+    changed.write_text(a3c.read_text().replace("    stop = StopRequest()\n", "    stop = StopRequest()  # !\n", 1))
+    assert differences([template, changed]) == [
+        "main of a3c_continuous.py changes lines of the shared main, not only adds some"
+    ]
 
 
 def test_the_comparison_finds_a_changed_line(tmp_path):

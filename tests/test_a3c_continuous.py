@@ -1,0 +1,206 @@
+"""Tests of a3c_continuous.py: its loss, its returns, its optimiser, and the asynchronous workers end to end.
+
+The pieces it shares with the family (env factory, GAE, rollout, update, plumbing) are the same code
+(tests/test_script_family.py) and are tested in tests/test_vsop_continuous.py; one optimised iteration is
+compared with a plain one in tests/test_equivalence.py.
+"""
+
+import dataclasses
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from tests.harness import ROOT, load_script, run_dirs, run_script, scalars, script_env
+
+a3c = load_script("a3c_continuous")
+FAST = ["--env-id", "Hopper-v4", "--no-compile", "--no-cuda", "--no-progress"]
+
+
+def make_args(**overrides):
+    return dataclasses.replace(a3c.Args(progress=False, cuda=False), **overrides)
+
+
+def test_defaults_are_the_table_3_a3c_column():
+    table_3 = {
+        **dict(total_timesteps=3_000_000, num_envs=1, num_steps=5, learning_rate=7e-4, anneal_lr=True),
+        **dict(adam_eps=3e-6, gamma=0.99, gae_lambda=1.0, num_minibatches=1, update_epochs=1, ent_coef=0.0),
+        **dict(vf_coef=0.5, max_grad_norm=0.5, norm_obs=True, norm_reward=True, width=64, activation="tanh"),
+    }
+    args = a3c.Args()
+    assert {key: getattr(args, key) for key in table_3} == table_3
+    assert args.num_workers == 1  # synchronous, as the paper's numbers were made
+    assert not hasattr(args, "dropout_rate") and not hasattr(args, "spectral_norm")
+
+
+def test_loss_is_the_plain_policy_gradient_on_a_hand_made_batch():
+    logprob = torch.tensor([-1.0, -2.0, -0.5, -3.0], requires_grad=True)
+    entropy = torch.tensor([1.0, 1.0, 2.0, 2.0])
+    value = torch.tensor([0.0, 1.0, 2.0, 3.0])
+    advantages = torch.tensor([2.0, -1.0, 0.5, -4.0])
+    returns = torch.ones(4)
+    loss, pg, v, ent = a3c.a3c_loss(logprob, entropy, value, advantages, returns, make_args(ent_coef=0.1))
+    expected_pg = -(2.0 * -1.0 + -1.0 * -2.0 + 0.5 * -0.5 + -4.0 * -3.0) / 4  # -mean(A log pi) = -2.9375
+    expected_v = 0.5 * (1 + 0 + 1 + 4) / 4
+    assert pg.item() == pytest.approx(expected_pg) and v.item() == pytest.approx(expected_v)
+    assert loss.item() == pytest.approx(expected_pg - 0.1 * 1.5 + 0.5 * expected_v)
+    pg.backward()
+    # every sample's gradient is -A / n, negative advantages included (VSOP's ReLU would zero them)
+    assert logprob.grad.tolist() == pytest.approx([-0.5, 0.25, -0.125, 1.0])
+
+
+def test_lambda_one_gives_n_step_returns():
+    """GAE with lambda 1 on a 5-step rollout: R_t = r_t + g r_{t+1} + ... + g^(T-t) V(s_T), cut at episode ends."""
+    gamma = 0.9
+    rewards = np.array([[1.0], [2.0], [3.0], [4.0], [5.0]])
+    values = np.array([[0.5], [1.0], [-1.0], [2.0], [0.0]])
+    dones = np.array([[0.0], [1.0], [0.0], [0.0], [0.0]])  # the episode ends at step 1, terminated
+    bootstrap = 10.0  # V of the state after the last step
+    next_values = np.array([[1.0], [0.0], [2.0], [0.0], [bootstrap]])  # V(s_{t+1}), 0 after the end
+    advantages = a3c.gae(rewards, values, next_values, dones, gamma, 1.0)
+    returns = advantages + values
+    by_hand = [
+        1.0 + 0.9 * 2.0,  # the episode ends at step 1: no bootstrap
+        2.0,
+        3.0 + 0.9 * 4.0 + 0.81 * 5.0 + 0.729 * bootstrap,
+        4.0 + 0.9 * 5.0 + 0.81 * bootstrap,
+        5.0 + 0.9 * bootstrap,
+    ]
+    assert returns[:, 0] == pytest.approx(by_hand)
+
+
+def test_rmsprop_with_the_table_s_epsilon():
+    args = make_args()
+    optimizer = a3c.make_optimizer(a3c.Agent(3, 1, args), args)
+    assert isinstance(optimizer, torch.optim.RMSprop)
+    group = optimizer.param_groups[0]
+    assert (group["lr"], group["eps"], group["alpha"], group["momentum"], group["centered"]) == (
+        7e-4,
+        3e-6,
+        0.99,
+        0,
+        False,
+    )
+
+
+def test_shared_optimizer_state_is_the_state_of_a_first_step():
+    """share_optimizer_state creates what RMSprop's first step creates, so a step from it is a first step."""
+    args = make_args()
+    torch.manual_seed(0)
+    agents = [a3c.Agent(3, 2, args) for _ in range(2)]
+    agents[1].load_state_dict(agents[0].state_dict())
+    optimizers = [a3c.make_optimizer(agent, args) for agent in agents]
+    a3c.share_optimizer_state(optimizers[1])
+    assert all(v.is_shared() for s in optimizers[1].state.values() for v in s.values())
+    for agent, optimizer in zip(agents, optimizers):
+        for p in agent.parameters():
+            p.grad = torch.ones_like(p)
+        optimizer.step()
+    for (name, a), b in zip(agents[0].state_dict().items(), agents[1].state_dict().values()):
+        assert torch.equal(a, b), name
+    plain, shared = optimizers[0].state_dict()["state"], optimizers[1].state_dict()["state"]
+    assert all(torch.equal(plain[i][k], shared[i][k]) for i in plain for k in plain[i])
+
+
+def test_worker_statistics_split_and_merge_a_checkpoint_s():
+    stats = {"obs_rms": ["w0e0", "w0e1", "w1e0", "w1e1"], "return_rms": [0, 1, 2, 3]}
+    parts = [a3c.worker_statistics(stats, w, 2) for w in range(2)]
+    assert parts[1] == {"obs_rms": ["w1e0", "w1e1"], "return_rms": [2, 3]}
+    assert a3c.merged_statistics(parts) == stats
+    # statistics of a synchronous run (one env): every worker starts from them
+    assert a3c.worker_statistics({"obs_rms": ["sync"]}, 1, 1) == {"obs_rms": ["sync"]}
+
+
+def test_synchronous_logs_and_checkpoints_are_paced_in_steps(tmp_path):
+    """5-step iterations: scalars every --log-every steps (and at the end), not at each of the 200 iterations."""
+    result = run_script("a3c_continuous", *FAST, "--total-timesteps", "1000", "--log-every", "250", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (run_dir,) = run_dirs(tmp_path)
+    logged = scalars(run_dir)
+    assert [step for step, _ in logged["charts/learning_rate"]] == [250, 500, 750, 1000]
+    assert [step for step, _ in logged["charts/SPS"]] == [250, 500, 750, 1000]  # SPS from iteration 1 on
+    lines = [line for line in result.stdout.splitlines() if line.startswith("iteration ")]
+    assert [line.split(",")[0] for line in lines] == [f"iteration {i}/200" for i in (50, 100, 150, 200)]
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert (state["iteration"], state["global_step"]) == (200, 1000)
+
+
+def workers_line(stdout: str) -> list[int]:
+    """The iterations of each worker, from 'the workers ran A + B = N iterations of 5 steps'."""
+    (match,) = re.findall(r"the workers ran ([\d + ]+) = (\d+) iterations", stdout)
+    counts = [int(n) for n in match[0].split(" + ")]
+    assert sum(counts) == int(match[1])
+    return counts
+
+
+def test_asynchronous_workers_share_one_model(tmp_path):
+    total = 2000
+    flags = [*FAST, "--num-workers", "2", "--total-timesteps", str(total), "--log-every", "250", "--save-model"]
+    result = run_script("a3c_continuous", *flags, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Traceback" not in result.stderr
+    assert "2 asynchronous workers (Hogwild) on the CPU" in result.stdout
+    counts = workers_line(result.stdout)
+    assert len(counts) == 2 and all(n > 0 for n in counts)  # every worker ran iterations
+    (run_dir,) = run_dirs(tmp_path)
+    logged = scalars(run_dir)
+    # the global step adds up across the workers: their iterations make the budget, logged to its end
+    assert sum(counts) * 5 == total == logged["charts/learning_rate"][-1][0]
+    assert [step for step, _ in logged["charts/learning_rate"]] == list(range(250, total + 1, 250))
+    episodes = [step for step, _ in logged["charts/episodic_return"]]
+    assert episodes and len(set(episodes)) == len(episodes) and all(0 < s <= total for s in episodes)
+
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert (state["iteration"], state["global_step"]) == (total // 5, total)
+    # both workers applied their updates to the shared parameters and the shared RMSprop statistics
+    # (lock-free: a rare lost increment of the shared step count is possible, hence not ==)
+    assert max(counts) < state["optimizer"]["state"][0]["step"].item() <= sum(counts)
+    # each worker's envs kept statistics of their own
+    first, second = state["env_statistics"]["obs_rms"]
+    assert first.count > 1 and second.count > 1 and not np.array_equal(first.mean, second.mean)
+    # the shared model learned: it is not the initial model of this seed
+    args = make_args(**{k: v for k, v in state["args"].items() if k in {"width", "activation"}})
+    torch.manual_seed(1)
+    initial = a3c.Agent(11, 3, args).state_dict()
+    model = torch.load(run_dir / "model.pt", weights_only=False)["agent"]
+    assert all(not torch.equal(initial[name], model[name]) for name in initial)
+
+
+def test_sigterm_stops_every_worker_and_the_checkpoint_resumes(tmp_path):
+    flags = [*FAST, "--num-workers", "2", "--total-timesteps", "1000000", "--checkpoint-every", "500"]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "a3c_continuous.py"), *flags, "--log-every", "500"],
+        cwd=tmp_path,
+        env=script_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("runs/*/checkpoint.pt")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == a3c.EXIT_STOPPED, err[-3000:]
+    (run_dir,) = run_dirs(tmp_path)
+    (stopped_at,) = re.findall(r"stopped at global_step=(\d+); checkpoint saved", out)
+    stopped_at = int(stopped_at)
+    assert sum(workers_line(out)) * 5 == stopped_at
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert (state["global_step"], state["iteration"]) == (stopped_at, stopped_at // 5)
+    assert len(state["env_statistics"]["obs_rms"]) == 2 and state["args"]["num_workers"] == 2
+
+    end = stopped_at + 500
+    folder = f"runs/{run_dir.name}"
+    resumed = run_script("a3c_continuous", "--resume", folder, "--total-timesteps", str(end), cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"resuming {folder} at global_step={stopped_at}" in resumed.stdout
+    assert sum(workers_line(resumed.stdout)) == 100  # the 100 iterations left, between the two workers
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert (state["global_step"], state["iteration"]) == (end, end // 5)
+    assert scalars(run_dir)["charts/learning_rate"][-1][0] == end
