@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from tests.harness import ROOT, load_script, run_dirs, run_script, scalars, script_env
+from tests.test_continuous_runs import run_in_process
 
 a3c = load_script("a3c_continuous")
 FAST = ["--env-id", "Hopper-v4", "--no-compile", "--no-cuda", "--no-progress"]
@@ -116,15 +117,14 @@ def test_worker_statistics_split_and_merge_a_checkpoint_s():
     assert a3c.worker_statistics({"obs_rms": ["sync"]}, 1, 1) == {"obs_rms": ["sync"]}
 
 
-def test_synchronous_logs_and_checkpoints_are_paced_in_steps(tmp_path):
+def test_synchronous_logs_and_checkpoints_are_paced_in_steps(tmp_path, capsys):
     """5-step iterations: scalars every --log-every steps (and at the end), not at each of the 200 iterations."""
-    result = run_script("a3c_continuous", *FAST, "--total-timesteps", "1000", "--log-every", "250", cwd=tmp_path)
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert run_in_process(a3c, [*FAST, "--total-timesteps", "1000", "--log-every", "250"], tmp_path) == 0
     (run_dir,) = run_dirs(tmp_path)
     logged = scalars(run_dir)
     assert [step for step, _ in logged["charts/learning_rate"]] == [250, 500, 750, 1000]
     assert [step for step, _ in logged["charts/SPS"]] == [250, 500, 750, 1000]  # SPS from iteration 1 on
-    lines = [line for line in result.stdout.splitlines() if line.startswith("iteration ")]
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iteration ")]
     assert [line.split(",")[0] for line in lines] == [f"iteration {i}/200" for i in (50, 100, 150, 200)]
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert (state["iteration"], state["global_step"]) == (200, 1000)
@@ -138,43 +138,11 @@ def workers_line(stdout: str) -> list[int]:
     return counts
 
 
-def test_asynchronous_workers_share_one_model(tmp_path):
-    total = 2000
-    flags = [*FAST, "--num-workers", "2", "--total-timesteps", str(total), "--log-every", "250", "--save-model"]
-    result = run_script("a3c_continuous", *flags, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "Traceback" not in result.stderr
-    assert "2 asynchronous workers (Hogwild) on the CPU" in result.stdout
-    counts = workers_line(result.stdout)
-    assert len(counts) == 2 and all(n > 0 for n in counts)  # every worker ran iterations
-    (run_dir,) = run_dirs(tmp_path)
-    logged = scalars(run_dir)
-    # the global step adds up across the workers: their iterations make the budget, logged to its end
-    assert sum(counts) * 5 == total == logged["charts/learning_rate"][-1][0]
-    assert [step for step, _ in logged["charts/learning_rate"]] == list(range(250, total + 1, 250))
-    episodes = [step for step, _ in logged["charts/episodic_return"]]
-    assert episodes and len(set(episodes)) == len(episodes) and all(0 < s <= total for s in episodes)
-
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert (state["iteration"], state["global_step"]) == (total // 5, total)
-    # both workers applied their updates to the shared parameters and the shared RMSprop statistics
-    # (lock-free: a rare lost increment of the shared step count is possible, hence not ==)
-    assert max(counts) < state["optimizer"]["state"][0]["step"].item() <= sum(counts)
-    # each worker's envs kept statistics of their own
-    first, second = state["env_statistics"]["obs_rms"]
-    assert first.count > 1 and second.count > 1 and not np.array_equal(first.mean, second.mean)
-    # the shared model learned: it is not the initial model of this seed
-    args = make_args(**{k: v for k, v in state["args"].items() if k in {"width", "activation"}})
-    torch.manual_seed(1)
-    initial = a3c.Agent(11, 3, args).state_dict()
-    model = torch.load(run_dir / "model.pt", weights_only=False)["agent"]
-    assert all(not torch.equal(initial[name], model[name]) for name in initial)
-
-
-def test_sigterm_stops_every_worker_and_the_checkpoint_resumes(tmp_path):
+def test_asynchronous_workers_share_one_model_stop_on_sigterm_and_resume(tmp_path):
+    """Two workers, stopped by SIGTERM after their first checkpoint, then resumed to the end of a new budget."""
     flags = [*FAST, "--num-workers", "2", "--total-timesteps", "1000000", "--checkpoint-every", "500"]
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "a3c_continuous.py"), *flags, "--log-every", "500"],
+        [sys.executable, str(ROOT / "a3c_continuous.py"), *flags, "--log-every", "250"],
         cwd=tmp_path,
         env=script_env(),
         stdout=subprocess.PIPE,
@@ -186,21 +154,40 @@ def test_sigterm_stops_every_worker_and_the_checkpoint_resumes(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == a3c.EXIT_STOPPED, err[-3000:]
+    assert proc.returncode == a3c.EXIT_STOPPED, err[-3000:]  # every worker stopped, a checkpoint written
+    assert "Traceback" not in err and "2 asynchronous workers (Hogwild) on the CPU" in out
     (run_dir,) = run_dirs(tmp_path)
-    (stopped_at,) = re.findall(r"stopped at global_step=(\d+); checkpoint saved", out)
-    stopped_at = int(stopped_at)
-    assert sum(workers_line(out)) * 5 == stopped_at
+    (stopped_at,) = map(int, re.findall(r"stopped at global_step=(\d+); checkpoint saved", out))
+    assert sum(workers_line(out)) * 5 == stopped_at  # the workers' iterations add up to the global step
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert (state["global_step"], state["iteration"]) == (stopped_at, stopped_at // 5)
     assert len(state["env_statistics"]["obs_rms"]) == 2 and state["args"]["num_workers"] == 2
 
-    end = stopped_at + 500
+    end = stopped_at + 1000
     folder = f"runs/{run_dir.name}"
-    resumed = run_script("a3c_continuous", "--resume", folder, "--total-timesteps", str(end), cwd=tmp_path)
+    resumed = run_script(
+        "a3c_continuous", "--resume", folder, "--total-timesteps", str(end), "--save-model", cwd=tmp_path
+    )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"resuming {folder} at global_step={stopped_at}" in resumed.stdout
-    assert sum(workers_line(resumed.stdout)) == 100  # the 100 iterations left, between the two workers
+    counts = workers_line(resumed.stdout)
+    assert len(counts) == 2 and all(n > 0 for n in counts) and sum(counts) == 200  # both ran the 200 left
+    logged = scalars(run_dir)
+    steps = [step for step, _ in logged["charts/learning_rate"]]
+    assert steps == sorted(set(steps)) and steps[-1] == end and all(s % 250 == 0 for s in steps[:-1])
+    episodes = [step for step, _ in logged["charts/episodic_return"]]
+    assert len(set(episodes)) == len(episodes) and all(0 < s <= end for s in episodes)  # one global step count
+
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert (state["global_step"], state["iteration"]) == (end, end // 5)
-    assert scalars(run_dir)["charts/learning_rate"][-1][0] == end
+    assert (state["iteration"], state["global_step"]) == (end // 5, end)
+    # both workers applied their updates to the shared parameters and the shared RMSprop statistics
+    # (lock-free: a rare lost increment of the shared step count is possible, hence not ==)
+    assert stopped_at // 5 + max(counts) < state["optimizer"]["state"][0]["step"].item() <= end // 5
+    # each worker's envs kept normalisation statistics of their own
+    first, second = state["env_statistics"]["obs_rms"]
+    assert first.count > 1 and second.count > 1 and not np.array_equal(first.mean, second.mean)
+    # the shared model learned: it is not the initial model of this seed
+    torch.manual_seed(1)
+    initial = a3c.Agent(11, 3, make_args()).state_dict()
+    model = torch.load(run_dir / "model.pt", weights_only=False)["agent"]
+    assert all(not torch.equal(initial[name], model[name]) for name in initial)

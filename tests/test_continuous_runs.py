@@ -5,6 +5,7 @@ script of the family; the plumbing they share byte for byte (tests/test_script_f
 vsop_continuous.py.
 """
 
+import os
 import random
 import signal
 import subprocess
@@ -19,6 +20,8 @@ from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_scrip
 
 vsop = load_script("vsop_continuous")
 SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
+# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+MODULES = {script: load_script(script) for script in SCRIPTS}
 # tags a script logs beyond every script's LOGGED
 OWN_TAGS = {
     "ppo_continuous": {"losses/old_approx_kl", "losses/clipfrac"},
@@ -136,12 +139,14 @@ OWN_BAD_INPUTS = {
         (["--value-samples", "-1"], "--value-samples must be positive, got -1"),
     ],
 }
-# each kind of failure once as a real process (exit code, one line on stderr); every case in-process below
+# each kind of failure once as a real process (exit code, one line on stderr), and each other script's foreign
+# checkpoint (its name in the message); every case in-process below
 IN_A_PROCESS = {("--env-id", "Hopperr-v4"), ("--env-id", "CartPole-v1"), ("--num-minibatches", "3"),
                 ("--config", "typo.toml"), ("--resume", "other.pt"), ("--eval-only",)}  # fmt: skip
 CASES = [("vsop_continuous", flags, message) for flags, message in BAD_INPUTS if tuple(flags) in IN_A_PROCESS] + [
-    (script, flags, message) for script, cases in OWN_BAD_INPUTS.items() for flags, message in cases
+    (script, flags, message) for script, cases in OWN_BAD_INPUTS.items() for flags, message in cases[:1]
 ]
+OWN_CASES = [(script, flags, message) for script, cases in OWN_BAD_INPUTS.items() for flags, message in cases]
 
 
 def write_bad_inputs(folder, script):
@@ -173,6 +178,23 @@ def test_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypatch,
     monkeypatch.chdir(tmp_path)
     with pytest.raises(vsop.UsageError) as error:
         vsop.main(vsop.parse_args(["--env-id", "Hopper-v4", *flags, "--no-cuda"]))
+    assert message in str(error.value) and "\n" not in str(error.value)
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script, flags, message", OWN_CASES, ids=[f"{s} {' '.join(f)}" for s, f, _ in OWN_CASES])
+def test_own_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypatch, capsys, script, flags, message):
+    """Each script's own cases in-process, as above; a flag it does not have is tyro's exit 2."""
+    module = load_script(script)
+    write_bad_inputs(tmp_path, script)
+    monkeypatch.chdir(tmp_path)
+    if "Unrecognized options" in message:
+        with pytest.raises(SystemExit) as exit_:
+            module.parse_args(["--env-id", "Hopper-v4", *flags])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+        return
+    with pytest.raises(module.UsageError) as error:
+        module.main(module.parse_args(["--env-id", "Hopper-v4", *flags, "--no-cuda"]))
     assert message in str(error.value) and "\n" not in str(error.value)
     assert not (tmp_path / "runs").exists()
 
@@ -378,17 +400,30 @@ TABLE_7["ppo"].update(update_epochs=3, max_grad_norm=3.4)
 TABLE_7["a3c"].update(update_epochs=1, max_grad_norm=3.8)
 
 
+def run_in_process(module, argv: list[str], folder) -> int:
+    """module.main(module.parse_args(argv)) in this process, its runs/ in folder: no start-up of a process of its
+    own. The signal handlers that main installs are put back afterwards."""
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        return module.main(module.parse_args(argv))
+    finally:
+        os.chdir(cwd)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
 @pytest.mark.parametrize("config", TABLE_7)
-def test_classic_control_presets_run_on_pendulum(tmp_path, config):
-    script = f"{config}_continuous"
+def test_classic_control_presets_run_on_pendulum(tmp_path, capsys, config):
+    module = load_script(f"{config}_continuous")
     path = ROOT / "configs" / "classic" / f"{config}.toml"
-    values = load_script(script).load_config(str(path))
+    values = module.load_config(str(path))
     common = dict(gamma=0.99, width=64, activation="tanh", ent_coef=0.01)
     assert values == {**common, **TABLE_7[config]}
     steps = 2 * values["num_envs"] * values["num_steps"]
     flags = ["--config", str(path), "--env-id", "Pendulum-v1", "--total-timesteps", str(steps), *SHORT[-2:]]
-    result = run_script(script, *flags, "--no-compile", cwd=tmp_path)
-    assert_clean_exit(result, 0)
-    assert f"iteration 2/2, global_step={steps}" in result.stdout
+    assert run_in_process(module, [*flags, "--no-compile"], tmp_path) == 0
+    assert f"iteration 2/2, global_step={steps}" in capsys.readouterr().out
     (run_dir,) = run_dirs(tmp_path)
     assert run_dir.name.startswith(f"Pendulum-v1__{config}__1__")  # the config's name is the exp name

@@ -328,10 +328,9 @@ def plain_rmpg_update(agent, batch, args, low, high):
     return pg_loss.item()
 
 
-@pytest.mark.parametrize("compile", [False, True])
-def test_rmpg_update_equals_plain_update(compile):
-    if compile and shutil.which(os.environ.get("CXX", "g++")) is None:
-        pytest.skip("torch.compile on the CPU needs a C++ compiler")
+def test_rmpg_update_equals_plain_update():
+    # compiled where it can be, as it runs by default (its two parts are two graphs)
+    compile = shutil.which(os.environ.get("CXX", "g++")) is not None
     script = load_script("rmpg_continuous")
     args = dataclasses.replace(
         script.Args(progress=False, cuda=False),

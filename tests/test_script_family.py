@@ -80,7 +80,8 @@ def plumbing_names(path: Path) -> list[str]:
 
 def differences(scripts: list[Path], specific: dict[str, str] | None = None) -> list[str]:
     """One line per shared name whose code is not the same in every script that defines it, the names of
-    ALGORITHM_SPECIFIC and of `specific` (a family's own) aside."""
+    ALGORITHM_SPECIFIC and of `specific` (a family's own) aside, and the scripts SCRIPT_SPECIFIC names for a
+    name, which are held to ADDS_LINES_ONLY."""
     defs = {path.name: definitions(path) for path in scripts}
     names = sorted({name for d in defs.values() for name in d})
     report = []
@@ -96,7 +97,7 @@ def differences(scripts: list[Path], specific: dict[str, str] | None = None) -> 
             report.append(f"{name} differs: " + " | ".join(", ".join(group) for group in variants.values()))
             continue
         (shared,) = variants
-        for script in own:
+        for script in sorted(own):
             if (name, script) in ADDS_LINES_ONLY and not only_adds_lines(shared, defs[script][name]):
                 report.append(f"{name} of {script} changes lines of the shared {name}, not only adds some")
     return report
@@ -130,7 +131,7 @@ def test_layout_args_algorithm_main_then_plumbing(family):
 
 
 def test_script_specific_names_are_defined_and_differ_where_they_say():
-    """Every exception names a script of a family that defines the name, and is needed: that version differs."""
+    """Every exception names a script that defines the name, and is needed: that version differs."""
     scripts = {path.name: definitions(path) for paths in FAMILIES.values() for path in paths}
     for name, own in SCRIPT_SPECIFIC.items():
         assert name not in ALGORITHM_SPECIFIC, name
