@@ -7,6 +7,7 @@ tools start quickly and `run.py --dry-run` works without them.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import re
@@ -105,6 +106,31 @@ def require_file(path: str | Path, what: str) -> Path:
     if not p.is_file():
         raise UsageError(f"{what} not found: {path}")
     return p.resolve()
+
+
+def resolve_script(name: str, root: Path | None = None) -> Path:
+    """A training script given by path, or by its name at the repository root."""
+    path = Path(name)
+    if path.is_file():
+        return path.resolve()
+    at_root = (root or Path(__file__).resolve().parent.parent) / name
+    if not path.is_absolute() and at_root.is_file():
+        return at_root.resolve()
+    raise UsageError(f"script not found: {name}")
+
+
+def import_script(path: Path, module_name: str):
+    """Import a training script as a module; its `__main__` part does not run."""
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    if spec is None or spec.loader is None:
+        raise UsageError(f"cannot import {path}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[module_name] = module  # dataclasses look their module up while the class is made
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:
+        raise UsageError(f"cannot import {path}: {type(e).__name__}: {e}") from None
+    return module
 
 
 def absolutize_path_args(args: list[str], base: Path | None = None) -> list[str]:

@@ -43,7 +43,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error, require_file
+from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error, require_file, resolve_script
 from benchmark.sps import Variant, add_common_args, check_common_args, run_and_print
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -58,17 +58,6 @@ def family_scripts(root: Path | None = None) -> list[Path]:
     """The scripts of the family that exist at the repository root."""
     root = root or ROOT
     return [root / name for name in FAMILY if (root / name).is_file()]
-
-
-def resolve_script(name: str, root: Path | None = None) -> Path:
-    """A script given by path, or by its name at the repository root."""
-    path = Path(name)
-    if path.is_file():
-        return path.resolve()
-    at_root = (root or ROOT) / name
-    if not path.is_absolute() and at_root.is_file():
-        return at_root.resolve()
-    raise UsageError(f"script not found: {name}")
 
 
 def label_of(script: Path) -> str:
@@ -126,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             "stable-baselines3 is not installed: run with `uv run --extra sb3 python benchmark/sps_vs_sb3.py`,"
             " or pass --no-sb3"
         )
-    scripts = [resolve_script(s) for s in args.scripts] if args.scripts else None
+    scripts = [resolve_script(s, ROOT) for s in args.scripts] if args.scripts else None
     variants = build_variants(args.vsop_variants, with_sb3, args.threads, scripts)
     return run_and_print(variants, args, extra=[], base=SB3_LABEL if with_sb3 else None)
 

@@ -117,7 +117,6 @@ test run failed; 2 bad input; 130 stopped by a signal.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import math
 import os
@@ -146,6 +145,7 @@ from benchmark.common import (
     child_env,
     exit_on_usage_error,
     find_run_folder,
+    import_script,
     normalise_args,
     read_scalars,
     safe_filename,
@@ -423,16 +423,7 @@ class ScriptInfo:
 
 def inspect_script(path: Path) -> ScriptInfo:
     """Import a training script (its `__main__` part does not run) and read the fields of its Args."""
-    module_name = f"_tuned_{safe_filename(path.stem)}"
-    spec = importlib.util.spec_from_file_location(module_name, path)
-    if spec is None or spec.loader is None:
-        raise UsageError(f"cannot import {path}")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[module_name] = module  # dataclasses look their module up while the class is made
-    try:
-        spec.loader.exec_module(module)
-    except Exception as e:
-        raise UsageError(f"cannot import {path}: {type(e).__name__}: {e}") from None
+    module = import_script(path, f"_tuned_{safe_filename(path.stem)}")
     args_cls = getattr(module, "Args", None)
     if args_cls is None or not dataclasses.is_dataclass(args_cls):
         raise UsageError(f"{path} has no dataclass Args: not a training script of this repository")
