@@ -209,3 +209,49 @@ def test_sps_vs_sb3_times_the_family_against_sb3(tmp_path: Path, monkeypatch, ca
     monkeypatch.setattr(sps_vs_sb3, "ROOT", tmp_path / "empty")
     assert sps_vs_sb3.main(argv) == 2
     assert "name scripts with --scripts" in capsys.readouterr().err
+
+
+def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, monkeypatch, capsys):
+    from benchmark import random_actions
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["--env-id", "Pendulum-v1", "--total-timesteps", "3000", "--log-every", "1000", "--script"]
+    assert random_actions.main([*argv, "ppo_continuous.py", "--", "--num-envs", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "env of ppo_continuous.py (2 envs)" in out and "3,000 steps at" in out
+    (run,) = (tmp_path / "runs").iterdir()
+    rate, points = sps.sps_from_run(run)
+    assert points == 3 and rate > 0  # at steps 1000, 2000 and 3000
+    # The script's own checks of its flags apply, as one line.
+    assert random_actions.main([*argv, "ppo_continuous.py", "--", "--env-id", "Nope-v0"]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("error: cannot make environment 'Nope-v0'")
+    assert random_actions.main([*argv, "missing.py"]) == 2
+    assert capsys.readouterr().err == "error: script not found: missing.py\n"
+
+
+def test_phases_account_for_every_step_after_the_first_iteration(capsys):
+    from benchmark import phases
+
+    argv = ["--script", "a3c_continuous.py", "--env-id", "Pendulum-v1", "--total-timesteps", "200"]
+    assert phases.main([*argv, "--", "--no-compile"]) == 0
+    out = capsys.readouterr().out
+    # 40 iterations of 5 steps; the first one (which would compile) is left out
+    assert out.startswith("a3c_continuous.py on Pendulum-v1: 195 env steps after the first iteration, ")
+    rows = dict(line.strip("|").rsplit("|", 1) for line in out.splitlines()[3:])
+    micros = {name.strip(): int(value) for name, value in rows.items()}
+    assert list(micros)[:6] == [
+        "env step (with its wrappers)",
+        "policy forward in the rollout",
+        "rest of the rollout",
+        "values for GAE",
+        "GAE",
+        "update",
+    ]
+    assert all(v > 0 for v in micros.values())
+    total = micros.pop("total")
+    assert abs(sum(micros.values()) - total) <= len(micros)  # the rows add up to the total, up to rounding
+    assert phases.main([*argv, "--", "--num-workers", "2"]) == 2
+    assert "asynchronous A3C" in capsys.readouterr().err
+    assert phases.main([*argv[:4], "--total-timesteps", "5"]) == 2
+    assert "raise --total-timesteps" in capsys.readouterr().err
