@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -106,6 +107,7 @@ def measure(script: Path, argv: list[str]) -> Timers:
     if getattr(args, "num_workers", 1) > 1:
         raise UsageError("asynchronous A3C (--num-workers > 1) trains in other processes; time it with sps.py")
     cwd = os.getcwd()
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}  # main installs its own
     with tempfile.TemporaryDirectory(prefix="phases-") as tmp:
         os.chdir(tmp)
         try:
@@ -115,6 +117,8 @@ def measure(script: Path, argv: list[str]) -> Timers:
             raise UsageError(str(e)) from None
         finally:
             os.chdir(cwd)
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
     if timers.steps == 0:
         raise UsageError("the run had one iteration; give it at least two (raise --total-timesteps)")
     return timers

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 import textwrap
 from pathlib import Path
@@ -233,6 +234,7 @@ def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, mo
 def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     from benchmark import phases
 
+    handler = signal.getsignal(signal.SIGINT)
     argv = ["--script", "a3c_continuous.py", "--env-id", "Pendulum-v1", "--total-timesteps", "200"]
     assert phases.main([*argv, "--", "--no-compile"]) == 0
     out = capsys.readouterr().out
@@ -255,3 +257,4 @@ def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     assert "asynchronous A3C" in capsys.readouterr().err
     assert phases.main([*argv[:4], "--total-timesteps", "5"]) == 2
     assert "raise --total-timesteps" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGINT) is handler  # the script's own handlers do not outlive the measurement
