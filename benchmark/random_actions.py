@@ -41,6 +41,17 @@ from benchmark.common import (
 )
 
 
+def action_space(env_id: str, num_envs: int):
+    """The env's own action box, batched: the scripts' ClipAction wrapper widens the vector env's action
+    space to the reals, where sampling would draw from a normal distribution, not uniformly from the box."""
+    import gymnasium as gym
+
+    probe = gym.make(env_id)
+    space = gym.vector.utils.batch_space(probe.action_space, num_envs)
+    probe.close()
+    return space
+
+
 @exit_on_usage_error
 def main(argv: list[str] | None = None) -> int:
     own, script_flags = split_extra_args(sys.argv[1:] if argv is None else argv)
@@ -63,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError(str(e)) from None
     from torch.utils.tensorboard import SummaryWriter
 
+    actions = action_space(args.env_id, envs.num_envs)
+
     run_dir = Path("runs") / f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     n = envs.num_envs
     print(
@@ -72,10 +85,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     writer = SummaryWriter(str(run_dir))
     envs.reset(seed=args.seed)
-    envs.action_space.seed(args.seed)
+    actions.seed(args.seed)
     start, global_step, next_log = time.time(), 0, args.log_every
     while global_step < args.total_timesteps:
-        envs.step(envs.action_space.sample())
+        envs.step(actions.sample())
         global_step += n
         if global_step >= next_log or global_step >= args.total_timesteps:
             writer.add_scalar("charts/SPS", int(global_step / (time.time() - start)), global_step)

@@ -7,6 +7,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -223,6 +224,12 @@ def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, mo
     (run,) = (tmp_path / "runs").iterdir()
     rate, points = sps.sps_from_run(run)
     assert points == 3 and rate > 0  # at steps 1000, 2000 and 3000
+    # actions uniform in Pendulum's box [-2, 2], not in the real line of the ClipAction-wrapped vector env
+    space = random_actions.action_space("Pendulum-v1", 2)
+    space.seed(0)
+    draws = np.stack([space.sample() for _ in range(2000)])
+    assert draws.shape == (2000, 2, 1) and draws.min() >= -2 and draws.max() <= 2
+    assert np.histogram(draws, bins=4, range=(-2, 2))[0].min() > 850  # about 1000 per quarter of the box
     # The script's own checks of its flags apply, as one line.
     assert random_actions.main([*argv, "ppo_continuous.py", "--", "--env-id", "Nope-v0"]) == 2
     (line,) = capsys.readouterr().err.splitlines()
