@@ -233,7 +233,7 @@ def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, scr
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, script):
+def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, script):
     module = load_script(script)
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
     proc = subprocess.Popen(
@@ -275,33 +275,33 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, script):
     assert optimizer.state_dict()["state"][0]["step"] == stopped["optimizer"]["state"][0]["step"]
     envs.close()
 
-    resumed = run_script(script, "--resume", f"runs/{run_dir.name}", "--no-progress", cwd=tmp_path)
-    assert_clean_exit(resumed, 0)
-    assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in resumed.stdout
+    # resumed in this process: the stop and the checkpoint came from a process of its own
+    capsys.readouterr()
+    assert run_in_process(module, ["--resume", f"runs/{run_dir.name}", "--no-progress"], tmp_path) == 0
+    assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in capsys.readouterr().out
     assert run_dirs(tmp_path) == [run_dir]
     steps = [step for step, _ in scalars(run_dir)["charts/learning_rate"]]
     assert steps == list(range(256, 256 * 13, 256))  # monotonic, each iteration once, ending at total_timesteps
 
-    again = run_script(script, "--resume", str(run_dir / "checkpoint.pt"), cwd=tmp_path)
-    assert_clean_exit(again, 0)
-    assert "already finished at global_step=3072; nothing to do" in again.stdout
+    assert run_in_process(module, ["--resume", str(run_dir / "checkpoint.pt")], tmp_path) == 0
+    assert "already finished at global_step=3072; nothing to do" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_same_seed_same_returns_and_parameters(tmp_path, script):
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", "768", "--save-model", *SHORT]
-    for name in ("a", "b"):
+    for name in ("a", "b", "c"):
         (tmp_path / name).mkdir()
-        assert_clean_exit(run_script(script, *flags, cwd=tmp_path / name), 0)
+    # one run in a process of its own, the other two in this one (which has run other tests before)
+    assert_clean_exit(run_script(script, *flags, cwd=tmp_path / "a"), 0)
+    assert run_in_process(MODULES[script], flags, tmp_path / "b") == 0
     (a,), (b,) = run_dirs(tmp_path / "a"), run_dirs(tmp_path / "b")
     returns_a, returns_b = scalars(a)["charts/episodic_return"], scalars(b)["charts/episodic_return"]
     assert len(returns_a) > 5 and returns_a == returns_b
     model_a, model_b = torch.load(a / "model.pt", weights_only=False), torch.load(b / "model.pt", weights_only=False)
     assert all(torch.equal(model_a["agent"][k], model_b["agent"][k]) for k in model_a["agent"])
-    other_seed = tmp_path / "c"
-    other_seed.mkdir()
-    assert_clean_exit(run_script(script, *flags, "--seed", "2", cwd=other_seed), 0)
-    assert scalars(run_dirs(other_seed)[0])["charts/episodic_return"] != returns_a
+    assert run_in_process(MODULES[script], [*flags, "--seed", "2"], tmp_path / "c") == 0
+    assert scalars(run_dirs(tmp_path / "c")[0])["charts/episodic_return"] != returns_a
 
 
 def test_save_model_evaluate_and_extend(tmp_path):
@@ -312,28 +312,19 @@ def test_save_model_evaluate_and_extend(tmp_path):
     assert (run_dir / "model.pt").is_file()
     evals = scalars(run_dir)["eval/episodic_return"]
     assert len(evals) == 2 and "eval: mean episodic_return=" in result.stdout
-    # deterministic policy, frozen statistics: evaluating the saved model again gives the same returns
-    again = run_script(
-        "vsop_continuous",
-        "--eval-only",
-        "--resume",
-        str(run_dir / "model.pt"),
-        "--eval-episodes",
-        "2",
-        "--no-cuda",
-        cwd=tmp_path,
-    )
-    assert_clean_exit(again, 0)
+    # deterministic policy, frozen statistics: evaluating the saved model again (in this process) gives the
+    # same returns
+    module = MODULES["vsop_continuous"]
+    model = str(run_dir / "model.pt")
+    evaluate = ["--eval-only", "--resume", model, "--eval-episodes", "2", "--no-cuda"]
+    assert run_in_process(module, evaluate, tmp_path) == 0
     assert [v for _, v in scalars(run_dir)["eval/episodic_return"]][-2:] == [v for _, v in evals]
-    not_a_checkpoint = run_script("vsop_continuous", "--resume", str(run_dir / "model.pt"), "--no-cuda", cwd=tmp_path)
-    assert_clean_exit(not_a_checkpoint, 2)
-    assert "a saved model, not a checkpoint; evaluate it with --eval-only" in not_a_checkpoint.stderr
+    with pytest.raises(module.UsageError, match="a saved model, not a checkpoint; evaluate it with --eval-only"):
+        run_in_process(module, ["--resume", model, "--no-cuda"], tmp_path)
 
     # the finished run extended to twice its budget
-    extended = run_script(
-        "vsop_continuous", "--resume", str(run_dir), "--total-timesteps", "1024", "--eval-episodes", "2", cwd=tmp_path
-    )
-    assert_clean_exit(extended, 0)
+    extend = ["--resume", str(run_dir), "--total-timesteps", "1024", "--eval-episodes", "2", "--no-progress"]
+    assert run_in_process(module, extend, tmp_path) == 0
     logged = scalars(run_dir)
     # 6e-4 and 3e-4 over 2 iterations; extended to 4, the line goes on from 3e-4 to 0: no jump back up
     assert [step for step, _ in logged["charts/learning_rate"]] == [256, 512, 768, 1024]
