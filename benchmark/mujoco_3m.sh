@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# The paper's headline comparison (Figure 9) at its own budget: VSOP against PPO on Gymnasium
+# MuJoCo, 3M steps, through benchmark/run.py: 2 scripts x 3 envs x 3 seeds = 18 runs by default.
+# Each script's defaults are its Table 3 column (configs/mujoco/*.toml hold the same values, and
+# the tests keep the two equal), so the runs take no config and their exp names are the scripts'
+# stems: vsop_continuous, ppo_continuous. The runs go seed by seed and env by env, alternating the
+# scripts, so that a grid stopped early has both algorithms on the same tasks and seeds.
+#
+# Usage (from anywhere; runs land in grids/mujoco_3m/runs of the repository root unless --cwd says
+# otherwise; relative paths among the arguments are taken from the repository root):
+#   uv run bash benchmark/mujoco_3m.sh --workers 1       # one run at a time
+#   uv run bash benchmark/mujoco_3m.sh --dry-run         # look first
+#   SCRIPTS="a3c_continuous.py vsppo_continuous.py" uv run bash benchmark/mujoco_3m.sh   # the other baselines
+#   ENV_IDS="Hopper-v4 Walker2d-v4 HalfCheetah-v4 Ant-v4" uv run bash benchmark/mujoco_3m.sh
+# then export the finished runs (small CSVs, to keep) and report them:
+#   uv run python benchmark/export.py grids/mujoco_3m/runs --out benchmark/results/mujoco_3m/runs
+#   uv run python benchmark/report.py benchmark/results/mujoco_3m/runs --out benchmark/results/mujoco_3m \
+#       --compare vsop_continuous ppo_continuous --overwrite
+#
+# Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command
+# started again continues them and skips the finished ones.
+#
+# Arguments before `--` go to run.py, those after it to every training run
+# (after this preset's --total-timesteps and --no-cuda, so they can override them).
+# PYTHON picks the interpreter (default: python, e.g. under `uv run`).
+set -euo pipefail
+
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python}
+SCRIPTS=${SCRIPTS:-"vsop_continuous.py ppo_continuous.py"}
+ENV_IDS=${ENV_IDS:-"Hopper-v4 Walker2d-v4 HalfCheetah-v4"}
+SEEDS=${SEEDS:-"1 2 3"}
+TOTAL_TIMESTEPS=${TOTAL_TIMESTEPS:-3000000}
+
+tool_args=()
+run_args=()
+seen_sep=0
+for arg in "$@"; do
+    if [[ $seen_sep == 0 && $arg == "--" ]]; then
+        seen_sep=1
+    elif [[ $seen_sep == 0 ]]; then
+        tool_args+=("$arg")
+    else
+        run_args+=("$arg")
+    fi
+done
+
+# shellcheck disable=SC2086  # SCRIPTS, ENV_IDS and SEEDS are word lists on purpose
+exec $PYTHON benchmark/run.py \
+    --cwd grids/mujoco_3m \
+    --scripts $SCRIPTS \
+    --env-ids $ENV_IDS \
+    --seeds $SEEDS \
+    ${tool_args[@]+"${tool_args[@]}"} \
+    -- --total-timesteps "$TOTAL_TIMESTEPS" --no-cuda ${run_args[@]+"${run_args[@]}"}
