@@ -373,3 +373,53 @@ def refuse_overwrite(paths: list[Path], flag: str = "--overwrite") -> None:
     if existing:
         shown = ", ".join(existing[:3]) + (" ..." if len(existing) > 3 else "")
         raise UsageError(f"would overwrite {shown}; pass {flag} to allow it")
+
+
+# ----------------------------------------------------------------------------- exported runs
+# export.py writes one file per finished run: a first line that says what it is, the run's metadata as
+# `# name: JSON value` lines, then a CSV of its episodes, gzip-compressed.
+
+EXPORT_SUFFIX = ".csv.gz"
+EXPORT_FIRST_LINE = "# benchmark/export.py: one run's episodes, format 1"
+EXPORT_COLUMNS = ["kind", "global_step", "episodic_return", "episodic_length"]
+
+
+def is_export(path: Path) -> bool:
+    return path.name.endswith(EXPORT_SUFFIX) and path.is_file()
+
+
+def read_export_text(text: str, header_only: bool = False) -> tuple[dict, list[list[str]]]:
+    """An export's metadata and its CSV rows (as text); ValueError if the text is not an export."""
+    import csv
+
+    lines = text.splitlines()
+    if not lines or lines[0] != EXPORT_FIRST_LINE:
+        raise ValueError("not a file of benchmark/export.py (its first line differs)")
+    meta, i = {}, 1
+    while i < len(lines) and lines[i].startswith("# "):
+        name, sep, value = lines[i][2:].partition(": ")
+        if not sep:
+            raise ValueError(f"line {i + 1} is not `# name: value`")
+        meta[name] = json.loads(value)
+        i += 1
+    if header_only:
+        return meta, []
+    rows = list(csv.reader(lines[i:]))
+    if not rows or rows[0] != EXPORT_COLUMNS:
+        raise ValueError(f"its CSV header is not {','.join(EXPORT_COLUMNS)}")
+    return meta, rows[1:]
+
+
+def read_export(path: Path, header_only: bool = False) -> tuple[dict, list[list[str]]]:
+    """read_export_text of a file; OSError, EOFError (a truncated file) or ValueError if it cannot be read."""
+    import gzip
+
+    with gzip.open(path, "rt", encoding="utf-8", newline="") as f:
+        if not header_only:
+            return read_export_text(f.read())
+        head = []
+        for line in f:
+            if head and not line.startswith("# "):
+                break
+            head.append(line)
+        return read_export_text("".join(head), header_only=True)

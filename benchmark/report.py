@@ -70,6 +70,7 @@ if __package__ in (None, ""):  # run as a file: make the `benchmark` package imp
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmark.common import (
+    EXPORT_SUFFIX,
     LEDGER_NAME,
     LOG_DIR_NAME,
     RETURN_TAG,
@@ -80,6 +81,7 @@ from benchmark.common import (
     has_event_files,
     ledger_records,
     parse_run_name,
+    read_export,
     read_scalars,
     record_run_dir,
     refuse_overwrite,
@@ -140,13 +142,47 @@ def load_run(path: Path, name: RunName, tag: str) -> RunData | None:
         return None
     steps = np.array([p[0] for p in points], dtype=np.float64)
     values = np.array([p[2] for p in points], dtype=np.float64)
-    if not np.all(np.isfinite(values)):
-        warn(f"{path}: dropping {int(np.sum(~np.isfinite(values)))} non-finite returns")
-        keep = np.isfinite(values)
-        steps, values = steps[keep], values[keep]
-        if len(values) == 0:
+    return _finite(RunData(name, path, steps, values, last_step))
+
+
+def load_export(path: Path, tag: str) -> RunData | None:
+    """A run exported by export.py: its episodes of the tag's kind (`charts/episodic_return`: charts), in the
+    order written, with the float32 values tensorboard stored, as load_run gives them from the run folder."""
+    try:
+        meta, rows = read_export(path)
+        name = parse_run_name(meta["run_folder"])
+        last_step = int(meta["steps_run"])
+    except (OSError, EOFError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        warn(f"skipping {path}: not a readable export ({type(e).__name__}: {e})")
+        return None
+    if name is None:
+        warn(f"skipping {path}: its run folder's name {meta['run_folder']!r} does not parse")
+        return None
+    kind, _, what = tag.partition("/")
+    if what != "episodic_return":
+        warn(f"skipping {path}: exports hold episodic returns only, not {tag}")
+        return None
+    try:
+        mine = [row for row in rows if row[0] == kind]
+        steps = np.array([int(row[1]) for row in mine], dtype=np.float64)
+        values = np.array([row[2] for row in mine], dtype=np.float32).astype(np.float64)
+    except (IndexError, ValueError) as e:
+        warn(f"skipping {path}: a malformed row ({type(e).__name__}: {e})")
+        return None
+    if len(values) == 0:
+        warn(f"skipping {path}: no {tag} points in it")
+        return None
+    return _finite(RunData(name, path, steps, values, last_step))
+
+
+def _finite(run: RunData) -> RunData | None:
+    keep = np.isfinite(run.returns)
+    if not np.all(keep):
+        warn(f"{run.path}: dropping {int(np.sum(~keep))} non-finite returns")
+        run.steps, run.returns = run.steps[keep], run.returns[keep]
+        if len(run.returns) == 0:
             return None
-    return RunData(name, path, steps, values, last_step)
+    return run
 
 
 def discover(paths: list[Path], tag: str = RETURN_TAG) -> list[RunData]:
@@ -155,7 +191,10 @@ def discover(paths: list[Path], tag: str = RETURN_TAG) -> list[RunData]:
     for root in paths:
         if not root.exists():
             raise UsageError(f"run folder not found: {root}")
-        for dirpath, dirnames, _ in os.walk(root):
+        if root.is_file() and root.name.endswith(EXPORT_SUFFIX):
+            runs += [run] if (run := load_export(root, tag)) is not None else []
+            continue
+        for dirpath, dirnames, filenames in os.walk(root):
             folder = Path(dirpath).resolve()
             if folder in seen:
                 continue
@@ -168,6 +207,10 @@ def discover(paths: list[Path], tag: str = RETURN_TAG) -> list[RunData]:
                     warn(f"skipping {sub}: {verdicts[sub]}")
                     dirnames.remove(d)
                     seen.add(sub)
+            for filename in sorted(f for f in filenames if f.endswith(EXPORT_SUFFIX)):
+                run = load_export(folder / filename, tag)
+                if run is not None:
+                    runs.append(run)
             if not has_event_files(folder):
                 if parse_run_name(folder.name) is not None:
                     warn(f"skipping {folder}: empty run folder (no tensorboard event files)")
@@ -189,7 +232,7 @@ def deduplicate(runs: list[RunData]) -> list[RunData]:
     for run in sorted(runs, key=lambda r: r.name.time):
         key = (run.name.env_id, run.name.exp_name, run.name.seed)
         if key in newest:
-            warn(f"{key[0]} {key[1]} seed {key[2]}: using {run.path.name}, ignoring older {newest[key].path.name}")
+            warn(f"{key[0]} {key[1]} seed {key[2]}: using {run.name.folder}, ignoring older {newest[key].name.folder}")
         newest[key] = run
     return list(newest.values())
 
@@ -597,7 +640,7 @@ def write_final_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: li
             for r, fs, au in zip(s.runs, s.finals, s.aucs):
                 used = min(len(r.returns), args.last_n)
                 seed_rows.append(
-                    [env, exp, r.name.seed, r.last_step, len(r.returns), used, _num(fs), _num(au), r.path.name]
+                    [env, exp, r.name.seed, r.last_step, len(r.returns), used, _num(fs), _num(au), r.name.folder]
                 )
                 seed_md.append(
                     [

@@ -197,6 +197,45 @@ def newest_run_folder(runs_dir: str, env_id: str, exp_name: str, seed: int, not_
     return best[1] if best else None
 
 
+def machine_info(python: str) -> dict:
+    """Where a run ran: OS, CPU model and count, GPU names (from nvidia-smi, where there is one), and the
+    torch version of the runs' interpreter `python`."""
+    import platform as _platform
+    import shutil as _shutil
+    import subprocess as _subprocess
+
+    cpu = _platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    gpus = []
+    if _shutil.which("nvidia-smi"):
+        try:
+            out = _subprocess.run(
+                ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True, text=True, timeout=20
+            ).stdout
+            gpus = [line.strip() for line in out.splitlines() if line.strip()]
+        except (OSError, _subprocess.SubprocessError):
+            pass
+    torch_version = None
+    try:  # the runs' interpreter's torch, without importing it
+        ask = "import importlib.metadata as m; print(m.version('torch'))"
+        out = _subprocess.run([python, "-c", ask], capture_output=True, text=True, timeout=60)
+        if out.returncode == 0:
+            torch_version = out.stdout.strip() or None
+    except (OSError, _subprocess.SubprocessError):
+        pass
+    return {
+        "platform": _platform.platform(),
+        "cpu": cpu or None,
+        "cpus": os.cpu_count(),
+        "gpu": ", ".join(gpus) or None,
+        "torch": torch_version,
+    }
+
+
 def run_child(
     cmd: list[str],
     cwd: str,
@@ -254,6 +293,7 @@ def run_child(
         run_dir = newest_run_folder(runs_dir, ident["env_id"], ident["exp_name"], ident["seed"], result["started"])
     result["run_dir"] = run_dir
     result["checkpoint"] = bool(run_dir) and os.path.isfile(os.path.join(run_dir, ident["checkpoint_name"]))
+    result["machine"] = machine_info(cmd[0])
     return result
 
 
@@ -376,6 +416,7 @@ class Outcome:
     resumable: bool = False
     run_dir: Path | None = None
     error: str | None = None
+    machine: dict | None = None
 
 
 class Ledger:
@@ -423,6 +464,8 @@ class Ledger:
         )
         if outcome.error:
             record["error"] = outcome.error
+        if outcome.machine:
+            record["machine"] = outcome.machine
         self._write(record)
 
 
@@ -680,6 +723,7 @@ class Hooks:
             resumable=status == "interrupted" and bool(result.get("checkpoint")),
             run_dir=run_dir,
             error=error,
+            machine=result.get("machine"),
         )
         self.ledger.append(outcome, job.command)
         self.progress.done(outcome)
