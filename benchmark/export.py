@@ -106,8 +106,8 @@ def finished_runs(runs_dir: Path) -> tuple[list[tuple[Path, list[dict]]], dict[s
         if last["status"] != "finished":
             others[last["status"]] = others.get(last["status"], 0) + 1
         elif run_dir is None or not run_dir.is_dir():
-            warn(f"{last.get('env_id')} {last.get('exp_name')} seed {last.get('seed')}: finished, but its run folder"
-                 f" {run_dir} is gone; not exported")  # fmt: skip
+            run = json.loads(last["key"])
+            warn(f"{run['env_id']} {run['exp_name']} seed {run['seed']}: finished, but its folder {run_dir} is gone")
             others["gone"] = others.get("gone", 0) + 1
         else:
             done.append((run_dir, records))

@@ -18,7 +18,8 @@
 #       --compare vsop_continuous ppo_continuous --overwrite
 #
 # Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command
-# started again continues them and skips the finished ones.
+# started again continues them and skips the finished ones, and on any machine it skips the runs
+# already exported to benchmark/results/mujoco_3m/runs (the committed results).
 #
 # Arguments before `--` go to run.py, those after it to every training run
 # (after this preset's --total-timesteps and --no-cuda, so they can override them).
@@ -48,6 +49,7 @@ done
 # shellcheck disable=SC2086  # SCRIPTS, ENV_IDS and SEEDS are word lists on purpose
 exec $PYTHON benchmark/run.py \
     --cwd grids/mujoco_3m \
+    --skip-exported benchmark/results/mujoco_3m/runs \
     --scripts $SCRIPTS \
     --env-ids $ENV_IDS \
     --seeds $SEEDS \

@@ -27,6 +27,8 @@ folder).  Starting the same grid again:
     from it, as the same command plus `--resume RUN_FOLDER`;
   runs that failed, or were stopped before their first checkpoint, start
     afresh.
+With `--skip-exported DIR`, the runs that benchmark/export.py exported to
+DIR (say, results committed from another machine) are skipped as well.
 A run is known by what defines it: the script's file name, the exp name, the
 content of its config, the env id, the seed and the extra arguments (`--x=1`
 and `--x 1` are the same), so a moved checkout or grid folder is still the
@@ -93,12 +95,15 @@ from benchmark.common import (
     child_env,
     config_identity,
     exit_on_usage_error,
+    is_export,
+    read_export,
     read_ledger,
     record_run_dir,
     require_file,
     run_key,
     shell_join,
     split_extra_args,
+    warn,
 )
 
 # Variables of this process that Ray's runtime environment passes on to the runs, where set.
@@ -382,6 +387,22 @@ def resumable_dir(record: dict | None, runs_dir: Path) -> Path | None:
         return None
     run_dir = record_run_dir(record, runs_dir)
     return run_dir if run_dir is not None and (run_dir / CHECKPOINT_NAME).is_file() else None
+
+
+def exported_keys(folder: Path) -> set[str]:
+    """The run keys of the runs export.py wrote to `folder`; a folder that is not there holds none."""
+    if not folder.is_dir():
+        warn(f"--skip-exported: {folder} does not exist; no run is skipped as exported")
+        return set()
+    keys = set()
+    for path in sorted(folder.iterdir()):
+        if not is_export(path):
+            continue
+        try:
+            keys.add(read_export(path, header_only=True)[0]["key"])
+        except (OSError, EOFError, UnicodeDecodeError, ValueError, KeyError) as e:
+            warn(f"--skip-exported: cannot read {path} ({type(e).__name__}: {e}); its run is not skipped")
+    return keys
 
 
 def classify(result: dict) -> str:
@@ -748,6 +769,12 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--stop-timeout", type=float, default=120.0, help="seconds stopped runs get to save and exit")
     p.add_argument("--ray-address", default=None, help="Ray cluster address, or 'local' to start one here")
     p.add_argument("--ray-gpus", type=float, default=0.0, help="GPUs Ray reserves per run")
+    p.add_argument(
+        "--skip-exported",
+        metavar="DIR",
+        type=Path,
+        help="skip the runs that benchmark/export.py exported to DIR (e.g. results made on another machine)",
+    )
     p.add_argument("--dry-run", action="store_true", help="print the commands and start nothing")
     args = p.parse_args(own)
     if args.workers is not None and args.workers < 1:
@@ -781,8 +808,10 @@ def main(argv: list[str] | None = None) -> int:
     grid = build_grid(scripts, configs, args.env_ids, args.seeds, extra)
     records = read_ledger(ledger_path)
     finished = {run for run in grid if is_finished(records.get(run.key), runs_dir)}
-    resume = {run: resumable_dir(records.get(run.key), runs_dir) for run in grid if run not in finished}
-    todo = [run for run in grid if run not in finished]
+    exported_elsewhere = exported_keys(args.skip_exported) if args.skip_exported else set()
+    exported = {run for run in grid if run not in finished and run.key in exported_elsewhere}
+    resume = {run: resumable_dir(records.get(run.key), runs_dir) for run in grid if run not in finished | exported}
+    todo = [run for run in grid if run not in finished | exported]
     to_resume = [run for run in todo if resume[run] is not None]
     cpus = args.cpus_per_run or max(run.cpus(args.threads) for run in grid)
 
@@ -796,17 +825,22 @@ def main(argv: list[str] | None = None) -> int:
         for run in grid:
             if run in finished:
                 mark, cmd = "# finished, would skip: ", run.command(python)
+            elif run in exported:
+                mark, cmd = "# exported, would skip: ", run.command(python)
             else:
                 mark, cmd = ("# stopped early, would continue: " if resume[run] else ""), commands[run]
             print(f"{mark}(cd {shell_join([str(cwd)])} && {caps}{shell_join(cmd)})")
+        in_export = f", {len(exported)} exported to {args.skip_exported}" if args.skip_exported else ""
         print(
-            f"{len(grid)} runs in the grid, {len(finished)} already finished, {len(todo)} to run"
+            f"{len(grid)} runs in the grid, {len(finished)} already finished{in_export}, {len(todo)} to run"
             f" ({len(to_resume)} of them continued from a checkpoint)"
         )
         return 0
 
     if finished:
         print(f"skipping {len(finished)} of {len(grid)} runs that already finished (ledger: {ledger_path})")
+    if exported:
+        print(f"skipping {len(exported)} of {len(grid)} runs exported to {args.skip_exported}")
     if not todo:
         print(f"nothing to run: all {len(grid)} runs already finished")
         return 0
@@ -857,7 +891,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if stopped:
         return RESUMABLE_EXIT
-    done_before = f", {len(finished)} of them before this start" if finished else ""
+    done_before = f", {len(finished | exported)} of them before this start" if finished | exported else ""
     print(f"all {len(grid)} runs of the grid finished{done_before} ({elapsed}); run folders in {runs_dir}")
     return 0
 

@@ -236,6 +236,39 @@ def test_failed_runs_reported_others_finish(grid_dir: Path):
     assert "[2/2]" in again.stdout and "fast seed" not in again.stdout
 
 
+def test_exported_runs_are_not_run_again(grid_dir: Path, tmp_path_factory):
+    """Runs exported on one machine (say, committed results) are skipped by the same grid on another."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from benchmark import export
+
+    first = run_tool(*grid("fast.toml"), "--", "--total-timesteps", "200", cwd=grid_dir)
+    assert first.returncode == 0, first.stderr
+    for record in ends(grid_dir):
+        assert record["machine"]["cpus"] == os.cpu_count() and record["machine"]["platform"]
+        with SummaryWriter(str(grid_dir / "runs" / record["run_dir"])) as writer:  # the stand-in writes no events
+            writer.add_scalar("charts/episodic_return", 1.0, 200)
+    exported = tmp_path_factory.mktemp("results") / "runs"
+    assert export.main([str(grid_dir / "runs"), "--out", str(exported)]) == 0
+    elsewhere = tmp_path_factory.mktemp("elsewhere")
+    shutil.copy(grid_dir / "train.py", elsewhere)
+    shutil.copy(grid_dir / "fast.toml", elsewhere)
+    args = [*grid("fast.toml", seeds=("1", "2", "3")), "--skip-exported", str(exported)]
+    dry = run_tool(*args, "--dry-run", "--", "--total-timesteps", "200", cwd=elsewhere)
+    assert "3 runs in the grid, 0 already finished, 2 exported to" in dry.stdout and "1 to run" in dry.stdout
+    assert dry.stdout.count("# exported, would skip: ") == 2
+    again = run_tool(*args, "--", "--total-timesteps", "200", cwd=elsewhere)
+    assert again.returncode == 0, again.stderr
+    assert f"skipping 2 of 3 runs exported to {exported}" in again.stdout
+    assert [r["seed"] for r in ends(elsewhere)] == [3]
+    assert "all 3 runs of the grid finished, 2 of them before this start" in again.stdout
+    # Other extra arguments are other runs; a folder that is not there skips nothing, with a warning.
+    other = run_tool(*args, "--dry-run", "--", "--total-timesteps", "300", cwd=elsewhere)
+    assert "0 exported to" in other.stdout and "3 to run" in other.stdout
+    missing = run_tool(*grid("fast.toml"), "--skip-exported", "nowhere", "--dry-run", cwd=elsewhere)
+    assert missing.returncode == 0 and "warning: --skip-exported: nowhere does not exist" in missing.stderr
+
+
 def test_unknown_run_folder_is_not_finished(grid_dir: Path):
     # One script names no run folder but makes one (found by its name and time); one makes none and exits 0.
     (grid_dir / "quiet.toml").write_text("quiet = true\n")
@@ -527,3 +560,16 @@ def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     per_seed = list(csv.DictReader((out_dir / "final_scores_per_seed.csv").open()))
     assert sorted(r["run"] for r in per_seed) == folders
     assert (out_dir / "curves_InvertedPendulum-v4.png").stat().st_size > 1000
+
+    # Exported, the grid gives the same report, byte for byte.
+    from benchmark import export
+
+    assert export.main([str(tmp_path / "runs"), "--out", str(tmp_path / "exported")]) == 0
+    assert sorted(p.name for p in (tmp_path / "exported").iterdir()) == [f"{f}.csv.gz" for f in folders]
+    from_export = tmp_path / "report_from_export"
+    compare = ["--compare", "vsop", "vsop_no_relu"]
+    assert report.main([str(tmp_path / "exported"), "--out", str(from_export), *argv[3:], *compare]) == 0
+    files = sorted(p.name for p in out_dir.iterdir())
+    assert sorted(p.name for p in from_export.iterdir()) == files and len(files) == 11
+    for name in files:
+        assert (out_dir / name).read_bytes() == (from_export / name).read_bytes(), name
