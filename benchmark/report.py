@@ -1,4 +1,4 @@
-"""Learning curves, final-score tables and aggregate metrics from tensorboard run folders.
+"""Learning curves, final-score tables and aggregate metrics from tensorboard run folders or their exports.
 
 Usage:
     python benchmark/report.py grids/short/runs --out grids/short/report
@@ -15,7 +15,10 @@ point per finished episode, at its global step; `--return-tag` picks another,
 e.g. `test/episodic_return`, the test levels of the ProcGen scripts, so that
 train and test returns are two reports) are what this tool reads, and
 the last step it logged any scalar at (evaluations aside) is how long it ran.
-Folders that are malformed (a name that does not parse, unreadable or empty
+Runs exported by export.py (`{run folder}.csv.gz`: its episodes and metadata)
+are read wherever they are found among the paths, or given as files, and give
+the same tables and figures as their run folders; committed results are such a
+folder.  Folders that are malformed (a name that does not parse, unreadable or empty
 event files, no episodic returns) are skipped with a warning naming them, and
 so are runs that run.py's ledger says failed, were stopped early or have not
 ended.  When the same env, exp name and seed appear more than once, the newest
