@@ -7,13 +7,13 @@
 #
 # Usage (from anywhere; runs land in grids/ablation/runs of the repository root unless --cwd says
 # otherwise; relative paths among the arguments are taken from the repository root):
-#   bash benchmark/ablation.sh                          # local pool, one run per core
-#   bash benchmark/ablation.sh --workers 8 --dry-run    # look first
-#   bash benchmark/ablation.sh --ray-address auto       # on a Ray cluster
-#   bash benchmark/ablation.sh --workers 4 -- --cuda    # after `--`: flags for every run
-#   ENV_IDS="Hopper-v4 Walker2d-v4" SEEDS="1 2 3" bash benchmark/ablation.sh
+#   uv run bash benchmark/ablation.sh                          # local pool, one run per core
+#   uv run bash benchmark/ablation.sh --workers 8 --dry-run    # look first
+#   uv run bash benchmark/ablation.sh --ray-address auto       # on a Ray cluster
+#   uv run bash benchmark/ablation.sh --workers 4 -- --cuda    # after `--`: flags for every run
+#   ENV_IDS="Hopper-v4 Walker2d-v4" SEEDS="1 2 3" uv run bash benchmark/ablation.sh
 # then:
-#   python benchmark/report.py grids/ablation/runs --out grids/ablation/report --compare vsop vsop_no_relu
+#   uv run python benchmark/report.py grids/ablation/runs --out grids/ablation/report --compare vsop vsop_no_relu
 #
 # Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command
 # started again continues them and skips the finished ones. The RMPG grid starts after the VSOP

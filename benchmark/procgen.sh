@@ -9,10 +9,10 @@
 #   uv run bash benchmark/procgen.sh --workers 1          # one run at a time (one GPU)
 #   uv run bash benchmark/procgen.sh --dry-run            # look first
 #   uv run bash benchmark/procgen.sh --ray-address auto   # on a Ray cluster
-#   ENV_IDS="coinrun starpilot" SEEDS="1 2" bash benchmark/procgen.sh -- --no-compile
+#   ENV_IDS="coinrun starpilot" SEEDS="1 2" uv run bash benchmark/procgen.sh -- --no-compile
 # then the training and the test levels as two reports:
-#   python benchmark/report.py grids/procgen/runs --out grids/procgen/report/train --compare vsop_procgen ppo_procgen
-#   python benchmark/report.py grids/procgen/runs --out grids/procgen/report/test --compare vsop_procgen ppo_procgen \
+#   uv run python benchmark/report.py grids/procgen/runs --out grids/procgen/report/train --compare vsop_procgen ppo_procgen
+#   uv run python benchmark/report.py grids/procgen/runs --out grids/procgen/report/test --compare vsop_procgen ppo_procgen \
 #       --return-tag test/episodic_return
 # (normalised with the easy-mode R_min and R_max of Cobbe et al. 2020 in benchmark/reference_scores.csv).
 #
