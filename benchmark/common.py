@@ -176,6 +176,77 @@ def shell_join(cmd: list[str]) -> str:
     return shlex.join(cmd)
 
 
+# ----------------------------------------------------------------------------- a run's log
+
+FRAME = "\u2502\u256d\u256e\u2570\u256f\u2500 "  # the box tyro draws around its errors
+
+
+def last_line(log: Path) -> str:
+    """The line of a failed run's log that says why: its last error line (`...: error: ...`, a Python
+    exception), else the first line of a framed message (tyro's), else its last line.  run.py's own
+    header lines (`# ...`) are not the run's."""
+    try:
+        lines = [line.strip() for line in Path(log).read_text(errors="replace").splitlines()]
+    except OSError:
+        return ""
+    lines = [line for line in lines if line and not line.startswith("# ")]
+    errors = [line for line in lines if "error:" in line.lower()]
+    framed = [line.strip(FRAME).strip() for line in lines if line.startswith("\u2502")]
+    framed = [line for line in framed if line]
+    chosen = errors[-1:] or framed[:1] or lines[-1:]
+    return chosen[0][:300] if chosen else ""
+
+
+_LOG_PATTERNS = {
+    "total": re.compile(r" for ([\d,]+) steps"),  # the scripts' first line
+    "step": re.compile(r"global_step=(\d+)"),
+    "sps": re.compile(r"\bSPS=(\d+)|^(\d+) SPS:", re.MULTILINE),
+    "last_return": re.compile(r"episodic_return=(\S+?),?(?:\s|$)", re.MULTILINE),
+    "mean_return": re.compile(r"mean_return\(last 20\)=(\S+?),"),
+}
+
+
+def log_status(log: Path, tail: int = 1 << 16) -> dict:
+    """What a running script's log says of its progress: the last global step, its total steps, SPS,
+    last episodic return and mean of the last 20, where the log has them (read from its first and last
+    `tail` bytes, so a long log costs no more than a short one)."""
+    try:
+        with open(log, "rb") as f:
+            head = f.read(tail).decode(errors="replace")
+            f.seek(0, os.SEEK_END)
+            start = max(f.tell() - tail, 0)
+            f.seek(start)
+            end = f.read().decode(errors="replace")
+        if start:
+            end = end.partition("\n")[2]  # the first line read may be cut
+    except OSError:
+        return {}
+    status = {}
+    for name, pattern in _LOG_PATTERNS.items():
+        found = pattern.findall(head if name == "total" else end)
+        if found:
+            value = found[0] if name == "total" else found[-1]
+            value = next(v for v in value if v) if isinstance(value, tuple) else value
+            try:
+                status[name] = float(value.replace(",", "")) if "return" in name else int(value.replace(",", ""))
+            except ValueError:
+                pass
+    return status
+
+
+def format_status(status: dict) -> str:
+    """`step 12,345/100,000, 812 SPS, last return 12.3 (mean of 20: 10.1)`, or what of it the log had."""
+    if "step" not in status:
+        return "starting (no step in its log yet)"
+    parts = [f"step {status['step']:,}" + (f"/{status['total']:,}" if "total" in status else "")]
+    if "sps" in status:
+        parts.append(f"{status['sps']:,} SPS")
+    if "last_return" in status:
+        mean = f" (mean of 20: {status['mean_return']:.1f})" if "mean_return" in status else ""
+        parts.append(f"last return {status['last_return']:.1f}{mean}")
+    return ", ".join(parts)
+
+
 # ----------------------------------------------------------------------------- run folders
 
 _RUN_NAME = re.compile(r"^(?P<env_id>.+?)__(?P<exp_name>.+)__(?P<seed>-?\d+)__(?P<time>\d+)$")

@@ -42,6 +42,11 @@ the runs to stop at once (the scripts keep their last periodic checkpoint).
 If run.py itself is killed, make sure its runs are gone before starting it
 again: runs whose folder has a checkpoint are continued from it.
 
+Progress: a line when a run ends (with the ETA of the grid at the pace of the
+runs finished so far; a failed run adds its own error line from its log),
+and every `--status-every` seconds a line per running run with its step,
+SPS and latest return, read from its log.
+
 Exit codes: 0 every run of the grid finished; 1 some failed (listed with
 their command and log at the end; the others still ran); 2 bad input; 75
 some runs were stopped early from outside (start run.py again to continue
@@ -95,7 +100,10 @@ from benchmark.common import (
     child_env,
     config_identity,
     exit_on_usage_error,
+    format_status,
     is_export,
+    last_line,
+    log_status,
     read_export,
     read_ledger,
     record_run_dir,
@@ -438,6 +446,7 @@ class Outcome:
     run_dir: Path | None = None
     error: str | None = None
     machine: dict | None = None
+    says: str = ""  # a failed run's own error line, from its log
 
 
 class Ledger:
@@ -483,8 +492,8 @@ class Ledger:
             started=datetime.fromtimestamp(outcome.started).isoformat(timespec="seconds"),
             duration_s=round(outcome.duration, 2),
         )
-        if outcome.error:
-            record["error"] = outcome.error
+        if outcome.error or outcome.says:
+            record["error"] = outcome.error or outcome.says
         if outcome.machine:
             record["machine"] = outcome.machine
         self._write(record)
@@ -500,12 +509,43 @@ def format_duration(seconds: float) -> str:
     return f"{h}:{m:02d}:{s:02d}"
 
 
+def plural(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"
+
+
 class Progress:
-    def __init__(self, total: int):
+    def __init__(self, total: int, status_every: float = 0.0, stop=None):
         self.total = total
         self.finished = self.failed = self.stopped = self.running = 0
         self.start = time.time()
+        self.status_every, self.next_status = status_every, time.monotonic() + status_every
+        self.stop = stop or (lambda: 0)  # how urgently the grid is being stopped
         self._lock = threading.Lock()
+
+    def eta(self) -> str:
+        """The rest of the grid at the pace of the runs that finished so far (the parallelism folded in).
+
+        None while no run has finished (a run that failed at once says nothing of how long the others take)
+        and once the grid is being stopped (the runs not started stay to do, for a later start).
+        """
+        done = self.finished + self.failed + self.stopped
+        if done >= self.total:
+            return "0:00:00"
+        if self.stop():
+            return "none (stopping)"
+        if not self.finished:
+            return "n/a until a run finishes"
+        return format_duration((time.time() - self.start) / self.finished * (self.total - done))
+
+    def status(self, running: list) -> None:
+        """Every `status_every` seconds, a line per running run: what its log says of its progress."""
+        if not self.status_every or time.monotonic() < self.next_status or not running:
+            return
+        self.next_status = time.monotonic() + self.status_every
+        with self._lock:
+            for job in running:
+                shown = format_status(log_status(job.log))
+                print(f"  running {job.run.label}: {shown} ({format_duration(time.time() - job.started)})", flush=True)
 
     def started(self) -> None:
         with self._lock:
@@ -525,15 +565,14 @@ class Progress:
                 self.failed += 1
                 status = f"FAILED (exit {outcome.returncode})"
             done = self.finished + self.failed + self.stopped
-            # Throughput so far predicts the rest; it folds in the parallelism.
-            elapsed = time.time() - self.start
-            eta = format_duration(elapsed / done * (self.total - done)) if done < self.total else "0:00:00"
             print(
                 f"[{done}/{self.total}] {status} {outcome.run.label} in {format_duration(outcome.duration)}"
                 f" | finished {self.finished}, running {self.running}, failed {self.failed},"
-                f" stopped {self.stopped}, total {self.total}, ETA {eta}",
+                f" stopped {self.stopped}, total {self.total}, ETA {self.eta()}",
                 flush=True,
             )
+            if outcome.status == "failed" and (outcome.says or outcome.error):
+                print(f"      {outcome.says or outcome.error}", flush=True)
 
 
 class StopRequest:
@@ -710,6 +749,7 @@ class Hooks:
             self.ledger.started(job)
 
     def tick(self, running: list[Job]) -> None:
+        self.progress.status(running)
         # The driver's own look at the logs, for the ledger: if run.py dies, the next start knows the folders.
         for job in running:
             if job.run_dir is None:
@@ -745,6 +785,7 @@ class Hooks:
             run_dir=run_dir,
             error=error,
             machine=result.get("machine"),
+            says=last_line(job.log) if status == "failed" else "",
         )
         self.ledger.append(outcome, job.command)
         self.progress.done(outcome)
@@ -767,6 +808,9 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--cwd", default=".", help="the grid's folder: working directory of the runs, output in CWD/runs")
     p.add_argument("--python", default=None, help="interpreter for the runs (default: this one)")
     p.add_argument("--stop-timeout", type=float, default=120.0, help="seconds stopped runs get to save and exit")
+    p.add_argument(
+        "--status-every", type=float, default=60.0, help="seconds between progress lines of the running runs; 0: none"
+    )
     p.add_argument("--ray-address", default=None, help="Ray cluster address, or 'local' to start one here")
     p.add_argument("--ray-gpus", type=float, default=0.0, help="GPUs Ray reserves per run")
     p.add_argument(
@@ -785,6 +829,8 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
         raise UsageError("--cpus-per-run must be at least 1")
     if args.stop_timeout <= 0:
         raise UsageError("--stop-timeout must be positive")
+    if args.status_every < 0:
+        raise UsageError("--status-every must be 0 or more")
     check_extra_args(extra)
     if any(a.split("=", 1)[0] == "--resume" for a in extra):
         raise UsageError("--resume is set by the tool for runs it continues; leave it out of the extra arguments")
@@ -845,11 +891,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"nothing to run: all {len(grid)} runs already finished")
         return 0
     if to_resume:
-        print(f"continuing {len(to_resume)} runs that were stopped early from their checkpoints")
+        print(f"continuing {plural(len(to_resume), 'run')} that were stopped early from their checkpoints")
 
     log_dir.mkdir(parents=True, exist_ok=True)
     ledger = Ledger(ledger_path, cwd)
-    progress = Progress(len(todo))
+    progress = Progress(len(todo), args.status_every)
     hooks = Hooks(ledger, progress, cwd, runs_dir)
     jobs = [Job(run, commands[run], log_dir / "pending.log", resume[run]) for run in todo]  # named at start
 
@@ -860,10 +906,11 @@ def main(argv: list[str] | None = None) -> int:
         where = f"Ray ({args.ray_address})"
     else:
         pool = LocalPool(args.workers or max(1, (os.cpu_count() or 1) // cpus), child_env(args.threads))
-        where = f"{pool.workers} local workers"
-    print(f"running {len(todo)} runs on {where}; logs in {log_dir}", flush=True)
+        where = plural(pool.workers, "local worker")
+    print(f"running {plural(len(todo), 'run')} on {where}; logs in {log_dir}", flush=True)
     # After ray.init, which installs signal handlers of its own.
     with StopRequest() as stop:
+        progress.stop = stop
         pool.execute(jobs, cwd, stop, args.stop_timeout, hooks, args.threads)
 
     outcomes = hooks.outcomes
@@ -873,7 +920,9 @@ def main(argv: list[str] | None = None) -> int:
     if failures:
         print(f"{len(failures)} of {len(todo)} runs failed ({elapsed}):", file=sys.stderr)
         for outcome, cmd in failures:
-            print(f"  FAILED (exit {outcome.returncode}): {shell_join(cmd)}", file=sys.stderr)
+            says = f": {outcome.says}" if outcome.says else ""
+            print(f"  FAILED (exit {outcome.returncode}) {outcome.run.label}{says}", file=sys.stderr)
+            print(f"    command: {shell_join(cmd)}", file=sys.stderr)
             print(f"    log: {outcome.log}", file=sys.stderr)
             if outcome.error:
                 print(f"    error: {outcome.error}", file=sys.stderr)

@@ -146,6 +146,7 @@ from benchmark.common import (
     exit_on_usage_error,
     find_run_folder,
     import_script,
+    last_line,
     normalise_args,
     read_scalars,
     safe_filename,
@@ -161,7 +162,6 @@ HEARTBEAT_INTERVAL = 60  # seconds; an RDB trial without a heartbeat for GRACE_P
 GRACE_PERIOD = 300
 SPEC_ATTR = "tune"  # the study's user attribute that holds what the study is
 RUN_FOLDER = re.compile(r"run folder (\S+)")
-FRAME = "\u2502\u256d\u256e\u2570\u256f\u2500 "  # the box tyro draws around its errors
 
 
 # ----------------------------------------------------------------------------- search space
@@ -652,20 +652,6 @@ def find_run_dir(log: Path, cwd: Path, env_id: str, exp_name: str, seed: int, st
     except OSError:
         pass
     return find_run_folder(cwd / "runs", env_id, exp_name, seed, started)
-
-
-def last_line(log: Path) -> str:
-    """The line of a failed run's log that says why: its last error line (`...: error: ...`, a Python
-    exception), else the first line of a framed message (tyro's), else its last line."""
-    try:
-        lines = [line.strip() for line in log.read_text(errors="replace").splitlines() if line.strip()]
-    except OSError:
-        return ""
-    errors = [line for line in lines if "error:" in line.lower()]
-    framed = [line.strip(FRAME).strip() for line in lines if line.startswith("\u2502")]
-    framed = [line for line in framed if line]
-    chosen = errors[-1:] or framed[:1] or lines[-1:]
-    return chosen[0][:300] if chosen else ""
 
 
 def exit_reason(rc: int, log: Path) -> str:

@@ -224,10 +224,14 @@ def test_failed_runs_reported_others_finish(grid_dir: Path):
     }
     for seed in (1, 2):
         r = records[("broken", seed)]
-        assert f"FAILED (exit 3): {r['command']}" in result.stderr
-        assert f"log: {r['log']}" in result.stderr
-        assert "error: this config always fails" in Path(r["log"]).read_text()
+        # The run's own error line beside its exit code, at the end and as it fails; and in the ledger.
+        assert f"FAILED (exit 3) Toy-v0 broken seed={seed}: error: this config always fails\n" in result.stderr
+        assert f"    command: {r['command']}\n    log: {r['log']}\n" in result.stderr
+        assert r["error"] == "error: this config always fails"
+        assert f"FAILED (exit 3) Toy-v0 broken seed={seed} in " in result.stdout
+    assert result.stdout.count("\n      error: this config always fails\n") == 2
     assert "finished 2, running 0, failed 2, stopped 0, total 4" in result.stdout
+    assert "running 4 runs on 2 local workers" in result.stdout
 
     # Only the failed runs are tried again.
     again = run_tool(*broken_grid, cwd=grid_dir)
@@ -269,6 +273,47 @@ def test_exported_runs_are_not_run_again(grid_dir: Path, tmp_path_factory):
     assert missing.returncode == 0 and "warning: --skip-exported: nowhere does not exist" in missing.stderr
 
 
+def test_running_runs_report_their_progress(grid_dir: Path):
+    """A line per running run every --status-every seconds, from its log; the ETA once a run has finished."""
+    (grid_dir / "steady.toml").write_text("sleep = 0.1\n")
+    args = [*grid("steady.toml", "fast.toml", seeds=("1",)), "--workers", "1", "--status-every", "0.3"]
+    result = run_tool(*args, "--", "--total-timesteps", "1000", cwd=grid_dir)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("running 2 runs on 1 local worker; logs in")
+    status = [line for line in lines if line.startswith("  running Toy-v0 steady seed=1: step ")]
+    assert len(status) >= 2 and all("/1,000, last return 1.0 (0:00:0" in line for line in status), lines
+    steps = [int(line.split(": step ")[1].split("/")[0].replace(",", "")) for line in status]
+    assert steps == sorted(steps) and steps[0] < 1000
+    # The first run to end has finished: the ETA is its pace; none before (one worker: nothing ended yet).
+    first_end = next(line for line in lines if line.startswith("[1/2] ok"))
+    assert "ETA 0:00:0" in first_end and "ETA n/a" not in first_end
+    assert run_tool(*args, "--status-every", "-1", cwd=grid_dir).stderr == "error: --status-every must be 0 or more\n"
+
+
+def test_log_status_reads_the_scripts_lines(tmp_path: Path):
+    from benchmark import common
+
+    log = tmp_path / "run.log"
+    lines = [
+        "# python vsop_continuous.py --env-id Hopper-v4",
+        "vsop_continuous.py: Hopper-v4 for 3,000,000 steps | exp_name vsop | run folder runs/x | device cpu",
+        "global_step=2048, episodic_return=12.35",
+        "iteration 1/1464, global_step=2048, SPS=n/a, mean_return(last 20)=12.3, ETA=n/a",
+        "812 SPS: about 1:01:00 for the remaining 2,995,904 steps",
+        "global_step=4100, episodic_return=-3.5e+01",
+    ]
+    log.write_text("\n".join(lines) + "\n")
+    status = common.log_status(log)
+    assert status == {"total": 3_000_000, "step": 4100, "sps": 812, "last_return": -35.0, "mean_return": 12.3}
+    assert common.format_status(status) == "step 4,100/3,000,000, 812 SPS, last return -35.0 (mean of 20: 12.3)"
+    with log.open("a") as f:  # a long log: only its ends are read, and the line cut at the tail's start is not
+        f.write("x" * 70000 + "global_step=999999\n" + "iteration 2/1464, global_step=4096, SPS=790, ETA=1:00:00\n")
+    assert common.log_status(log, tail=1000) == {"total": 3_000_000, "step": 4096, "sps": 790}
+    assert common.format_status({}) == "starting (no step in its log yet)"
+    assert common.log_status(tmp_path / "missing.log") == {}
+
+
 def test_unknown_run_folder_is_not_finished(grid_dir: Path):
     # One script names no run folder but makes one (found by its name and time); one makes none and exits 0.
     (grid_dir / "quiet.toml").write_text("quiet = true\n")
@@ -296,6 +341,9 @@ def test_stopped_grid_continues_each_run_once(grid_dir: Path):
     assert proc.returncode == 130, err
     assert "SIGINT: asking the runs to save a checkpoint and stop" in err
     assert "stopped: 2 runs stopped early (2 resumable from a checkpoint), 2 not started" in err
+    # No time to go for a grid being stopped: its other runs wait for the next start.
+    stopped_lines = [line for line in out.splitlines() if "stopped early" in line]
+    assert len(stopped_lines) == 2 and all(line.endswith("ETA none (stopping)") for line in stopped_lines), out
     records = ends(grid_dir)
     assert [(r["status"], r["returncode"], r["resumable"]) for r in records] == [("interrupted", 75, True)] * 2
     first_two = {r["run_dir"] for r in records}
@@ -516,7 +564,8 @@ def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     total, batch = 10240, 256
     configs = [str(ROOT / "configs" / "mujoco" / f"{n}.toml") for n in ("vsop", "vsop_no_relu")]
     args = ["--scripts", str(ROOT / "vsop_continuous.py"), "--configs", *configs, "--env-ids", "InvertedPendulum-v4"]
-    args += ["--seeds", "1", "--workers", "2", "--", "--total-timesteps", str(total), "--num-steps", str(batch)]
+    args += ["--seeds", "1", "--workers", "2", "--status-every", "2"]
+    args += ["--", "--total-timesteps", str(total), "--num-steps", str(batch)]
     args += ["--num-minibatches", "4", "--update-epochs", "1", "--no-cuda", "--no-compile", "--no-progress"]
     args += ["--checkpoint-every", "1"]
     proc = start_tool(*args, cwd=tmp_path)
@@ -537,6 +586,9 @@ def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     again = run_tool(*args, cwd=tmp_path, timeout=300)
     assert again.returncode == 0, again.stdout + again.stderr
     assert "continuing 2 runs that were stopped early from their checkpoints" in again.stdout
+    # run.py's progress lines read the script's own log lines
+    status = [line for line in again.stdout.splitlines() if line.startswith("  running InvertedPendulum-v4 vsop")]
+    assert any("/10,240, " in line and " SPS, last return " in line for line in status), again.stdout
     folders = run_folders(tmp_path)
     assert [f.rsplit("__", 1)[0] for f in folders] == [
         "InvertedPendulum-v4__vsop__1",
