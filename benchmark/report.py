@@ -386,12 +386,14 @@ def fmt_estimate(point: float, ci: tuple[float, float] | None, digits: int, no_c
     return fmt_ci(point, *ci, digits) if ci is not None else f"{point:.{digits}f} ({no_ci})"
 
 
-def fmt_steps(lo: float, hi: float | None = None) -> str:
-    """3000000 -> 3M, 200000 -> 200k, 200704 -> 200,704; `lo-hi` where they differ, both in one style."""
+def fmt_steps(lo: float, hi: float | None = None, among=()) -> str:
+    """3000000 -> 3M, 200000 -> 200k, 200704 -> 200,704; `lo-hi` where they differ, both in one style, and
+    the style that suits every step count of `among` too (the others of a table), so that a table has one."""
     values = [int(round(lo))] + ([int(round(hi))] if hi is not None and int(round(hi)) != int(round(lo)) else [])
-    if all(x >= 1_000_000 and x % 100_000 == 0 for x in values):
+    every = values + [int(round(x)) for x in among]
+    if all(x >= 1_000_000 and x % 100_000 == 0 for x in every):
         shown = [f"{x / 1_000_000:g}M" for x in values]
-    elif all(x >= 1_000 and x % 100 == 0 for x in values):
+    elif all(x >= 1_000 and x % 100 == 0 for x in every):
         shown = [f"{x / 1_000:g}k" for x in values]
     else:
         shown = [f"{x:,}" for x in values]
@@ -445,7 +447,9 @@ def overlapping_tick_labels(fig) -> list[tuple[str, str]]:
 
 
 def plot_aggregate(points: dict, cis: dict, exps: list[str]):
-    """rliable's interval plot, with as many x ticks per metric as fit without overlapping labels."""
+    """rliable's interval plot, with as many x ticks per metric as fit without overlapping labels.
+
+    `exps` label the rows, and are the keys of points and cis."""
     from matplotlib.ticker import MaxNLocator
     from rliable import plot_utils
 
@@ -606,7 +610,8 @@ def compute_scores(data, args) -> dict[str, dict[str, Scores]]:
         lengths = {exp: s.steps for exp, s in out[env].items()}
         shortest, longest = min(v[0] for v in lengths.values()), max(v[1] for v in lengths.values())
         if longest > shortest:
-            shown = ", ".join(f"{exp}: {fmt_steps(*v)}" for exp, v in lengths.items())
+            every = [x for v in lengths.values() for x in v]
+            shown = ", ".join(f"{exp}: {fmt_steps(*v, among=every)}" for exp, v in lengths.items())
             warn(
                 f"{env}: runs of different lengths ({shown} steps); final scores compare runs at different"
                 f" points of training, and AUCs cover steps {lo:.0f}-{hi:.0f} only"
@@ -621,6 +626,7 @@ def write_final_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: li
     """Writes the per-env and per-seed tables; returns the markdown of the per-env one."""
     rows, md_rows, seed_rows, seed_md = [], [], [], []
     notes: list[str] = []
+    every = [x for by_exp in scores.values() for s in by_exp.values() for x in s.steps]  # one style in the table
     for env, by_exp in scores.items():
         lo, hi = common_range([r for s in by_exp.values() for r in s.runs])
         lengths = {s.steps for s in by_exp.values()}
@@ -638,7 +644,7 @@ def write_final_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: li
                 + [_num(lo), _num(hi)]
             )
             mark = " †" if s.short else ""
-            steps = fmt_steps(*s.steps) + (" ‡" if uneven else "")
+            steps = fmt_steps(*s.steps, among=every) + (" ‡" if uneven else "")
             md_rows.append([env, exp, steps, str(len(s.runs)), fmt_estimate(f, fci, 1) + mark, fmt_estimate(a, aci, 1)])
             for r, fs, au in zip(s.runs, s.finals, s.aucs):
                 used = min(len(r.returns), args.last_n)
@@ -734,7 +740,13 @@ def write_aggregate(out: Path, envs: list[str], exps: list[str], finals, args) -
         )
     write_csv(out / "aggregate.csv", header, rows)
 
-    fig = plot_aggregate(points, cis, exps)
+    # Each row says its seeds; one seed has no interval to draw (its zero-width bar would look like a sure one).
+    labels = {x: f"{x} (n={summary[x][2]}{', no CI' if summary[x][1] is None else ''})" for x in exps}
+    fig = plot_aggregate(
+        {labels[x]: points[x] for x in exps},
+        {labels[x]: cis[x] if summary[x][1] is not None else np.stack([points[x], points[x]]) for x in exps},
+        [labels[x] for x in exps],
+    )
     fig.savefig(out / "aggregate.png", dpi=120, bbox_inches="tight")
     plt.close(fig)
     md = (
@@ -746,11 +758,21 @@ def write_aggregate(out: Path, envs: list[str], exps: list[str], finals, args) -
     return md, summary
 
 
+def plot_improvement(pair: str, p: float, ci: tuple[float, float]):
+    """rliable's plot of P(A > B) for `pair` ("A,B": the labels of the two sides), its axis held to what a
+    probability can be."""
+    from rliable import plot_utils
+
+    ax = plot_utils.plot_probability_of_improvement({pair: np.array([p])}, {pair: np.array(ci)})
+    ax.set_xlim(0.0, 1.0)
+    return ax
+
+
 def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args) -> tuple[str, str]:
     """P(a > b) with its CI; returns the markdown and a one-line summary."""
     import matplotlib.pyplot as plt
     from rliable import library as rly
-    from rliable import metrics, plot_utils
+    from rliable import metrics
 
     # P(A > B) compares runs within each env, so it needs no normalisation and uses every shared env.
     xa, xb = score_matrix(finals[a], shared, a), score_matrix(finals[b], shared, b)
@@ -768,7 +790,9 @@ def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args
         ["a", "b", "probability", "ci_low", "ci_high", "envs"],
         [[a, b, _num(p), "" if one else _num(lo), "" if one else _num(hi), " ".join(shared)]],
     )
-    ax = plot_utils.plot_probability_of_improvement({pair: np.array([p])}, {pair: np.array([lo, hi])})
+    note = "; no CI" if one else ""  # rliable splits the pair at its comma
+    labels = f"{a} (n={xa.shape[0]}{note}),{b} (n={xb.shape[0]}{note})"
+    ax = plot_improvement(labels, p, (p, p) if one else (lo, hi))
     ax.figure.savefig(out / "probability_of_improvement.png", dpi=120, bbox_inches="tight")
     plt.close(ax.figure)
     text = f"P({a} > {b}) = {fmt_estimate(p, None if one else (lo, hi), 3, 'one seed each, no CI')}"
@@ -781,9 +805,11 @@ def print_summary(
     scores: dict[str, dict[str, Scores]], exps: list[str], aggregate: dict, improvement: str | None
 ) -> None:
     width = max(len(x) for x in exps)
+    every = [r.last_step for by_exp in scores.values() for s in by_exp.values() for r in s.runs]
     for env, by_exp in scores.items():
         runs = [r for s in by_exp.values() for r in s.runs]
-        print(f"{env} ({fmt_steps(min(r.last_step for r in runs), max(r.last_step for r in runs))} steps):")
+        steps = fmt_steps(min(r.last_step for r in runs), max(r.last_step for r in runs), among=every)
+        print(f"{env} ({steps} steps):")
         for exp in exps:
             s = by_exp.get(exp)
             if s is not None:

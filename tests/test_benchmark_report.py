@@ -424,3 +424,43 @@ def test_return_tag_reports_test_returns_apart_from_training_returns(tmp_path):
     assert sorted(finals["test/episodic_return"]) == pytest.approx([x / 2 for x in expected])
     rc, _, err = run_report([str(runs), "--out", str(tmp_path / "x"), "--return-tag", "nope/episodic_return"])
     assert rc == 2 and "no runs with episodic returns (nope/episodic_return)" in err
+
+
+def test_one_seed_is_marked_in_the_figures_and_step_counts_have_one_style(tmp_path):
+    """One seed per exp: the aggregate figure's rows say so and draw no interval; P(A > B)'s axis ends at 1;
+    a table's step counts are written one way even where one env's would round and another's would not."""
+    runs = tmp_path / "runs"
+    write_run(runs, "Hopper-v4", "a", 1, np.arange(20.0), step=1000, sps_to=20000)  # ran 20,000 steps
+    write_run(runs, "Hopper-v4", "b", 1, np.arange(20.0) / 2, step=1000, sps_to=20000)
+    write_run(runs, "Walker2d-v4", "a", 1, np.arange(18.0), step=1024, sps_to=18432)  # ran 18,432 steps
+    write_run(runs, "Walker2d-v4", "b", 1, np.arange(18.0) / 2, step=1024, sps_to=18432)
+    write_refs(tmp_path / "refs.csv", REFS)
+    captured = {}
+    with pytest.MonkeyPatch.context() as mp:
+        real_aggregate, real_improvement = report.plot_aggregate, report.plot_improvement
+
+        def aggregate(points, cis, labels):
+            captured["aggregate"] = (points, cis, labels)
+            return real_aggregate(points, cis, labels)
+
+        def improvement(pair, p, ci):
+            captured["improvement"] = ax = real_improvement(pair, p, ci)
+            return ax
+
+        mp.setattr(report, "plot_aggregate", aggregate)
+        mp.setattr(report, "plot_improvement", improvement)
+        argv = [str(runs), "--out", str(tmp_path / "out"), "--reference", str(tmp_path / "refs.csv"), "--reps", "50"]
+        rc, stdout, err = run_report([*argv, "--poi-reps", "20", "--compare", "a", "b", "--last-n", "5"])
+    assert rc == 0, err
+    points, cis, labels = captured["aggregate"]
+    assert labels == ["a (n=1, no CI)", "b (n=1, no CI)"]
+    for label in labels:
+        assert np.array_equal(cis[label][0], points[label]) and np.array_equal(cis[label][1], points[label])
+    ax = captured["improvement"]
+    assert ax.get_xlim() == (0.0, 1.0) and max(ax.get_xticks()) <= 1.0
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["a (n=1; no CI)"]
+    md = (tmp_path / "out" / "final_scores.md").read_text()
+    assert "| Hopper-v4 | a | 20,000 | 1 |" in md and "| Walker2d-v4 | a | 18,432 | 1 |" in md and "20k" not in md
+    assert "Hopper-v4 (20,000 steps):" in stdout and "Walker2d-v4 (18,432 steps):" in stdout
+    assert report.fmt_steps(20000) == "20k" and report.fmt_steps(20000, among=[18432]) == "20,000"
+    assert report.fmt_steps(2_900_000, 3_000_000) == "2.9M-3M" and report.fmt_steps(3e6, among=[2e5]) == "3000k"
