@@ -42,8 +42,9 @@ Written to `--out` (an existing file there is only replaced with `--overwrite`):
   aggregate.md       median, IQM, mean and optimality gap across envs of the
   aggregate.csv      normalised final scores, (score - random) / (reference -
   aggregate.png      random) with the numbers of `--reference`, with 95%
-                     stratified-bootstrap CIs (rliable); envs without reference
-                     scores are left out with a warning;
+                     stratified-bootstrap CIs (rliable; the figure's rows give
+                     their seeds, `n=1, no CI` drawing no interval); envs
+                     without reference scores are left out with a warning;
   probability_of_improvement.png, .csv
                      with `--compare A B`: P(A > B), the chance that a run of
                      A beats a run of B on an env, averaged over the envs both
