@@ -234,6 +234,13 @@ def log_status(log: Path, tail: int = 1 << 16) -> dict:
     return status
 
 
+def format_duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}:{m:02d}:{s:02d}"
+
+
 def format_status(status: dict) -> str:
     """`step 12,345/100,000, 812 SPS, last return 12.3 (mean of 20: 10.1)`, or what of it the log had."""
     if "step" not in status:

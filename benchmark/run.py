@@ -100,6 +100,7 @@ from benchmark.common import (
     child_env,
     config_identity,
     exit_on_usage_error,
+    format_duration,
     format_status,
     is_export,
     last_line,
@@ -500,13 +501,6 @@ class Ledger:
 
 
 # ----------------------------------------------------------------------------- progress
-
-
-def format_duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    h, rest = divmod(seconds, 3600)
-    m, s = divmod(rest, 60)
-    return f"{h}:{m:02d}:{s:02d}"
 
 
 def plural(n: int, what: str) -> str:

@@ -97,8 +97,10 @@ running trial that the next worker marks failed after five minutes without a
 heartbeat (a journal file has no heartbeat: such a trial stays running and
 counts towards the budget).
 
-Output: one line per finished trial (its value, the best so far, the trials
-left); at the end, or with `--show` (which runs nothing), the best trial, and
+Output: while a run goes, a line every `--status-every` seconds (its step,
+SPS and latest return, from its log), and one when it ends (its final return
+and SPS); one line per finished trial (its value, the best so far, the trials
+left and, once a trial has run, about how long they may take); at the end, or with `--show` (which runs nothing), the best trial, and
 its hyperparameters as a TOML file for the script's `--config`
 (`--best-config`, default CWD/best.toml): the base config, the fixed
 dimensions and the searched values, so `SCRIPT --config best.toml` reproduces
@@ -145,8 +147,11 @@ from benchmark.common import (
     child_env,
     exit_on_usage_error,
     find_run_folder,
+    format_duration,
+    format_status,
     import_script,
     last_line,
+    log_status,
     normalise_args,
     read_scalars,
     safe_filename,
@@ -578,6 +583,7 @@ class Study:
     prune: bool = False
     prune_points: int = 10
     poll: float = 10.0
+    status_every: float = 60.0
     worker: str = field(default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}")
 
     def spec(self) -> dict:
@@ -628,6 +634,23 @@ def budget_used(study, before: int | None = None) -> int:
     states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.WAITING)
     trials = study.get_trials(deepcopy=False, states=states)
     return sum(1 for t in trials if before is None or t.number < before)
+
+
+def study_eta(study, left: int) -> str:
+    """The time the trials left may take, at the mean duration of the study's trials that ran to their end
+    or were pruned (skipped ones ran nothing), shared among the workers running now (this one and those
+    with a running trial); empty while no trial has such a duration."""
+    from optuna.trial import TrialState
+
+    trials = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED))
+    durations = [t.duration.total_seconds() for t in trials if t.duration and "skipped" not in t.user_attrs]
+    if not left or not durations:
+        return ""
+    mean = sum(durations) / len(durations)
+    workers = 1 + len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
+    rounds = math.ceil(left / workers)
+    pace = f"{format_duration(mean)} a trial, {plural(workers, 'worker')}"
+    return f", about {format_duration(mean * rounds)} to go ({pace})"
 
 
 def stop_child(proc: subprocess.Popen) -> None:
@@ -718,6 +741,7 @@ class TrialRunner:
             flags += [flag(name), flag_value(value)]
         (s.cwd / "runs" / LOG_DIR).mkdir(parents=True, exist_ok=True)
         runs = [(env_id, seed) for env_id in s.env_ids for seed in s.seeds]
+        self.num_runs = len(runs)
         for r, (env_id, seed) in enumerate(runs):
             self.run(r, env_id, seed, flags, last=r + 1 == len(runs))
         return sum(self.finished) / len(self.finished)
@@ -773,13 +797,19 @@ class TrialRunner:
                 start_new_session=True,  # a terminal's Ctrl-C reaches tune.py, which stops the run itself
             )
         run_dir, next_point = None, 0
+        which = f"trial {self.trial.number} run {r + 1}/{self.num_runs} ({env_id} seed {seed})"
+        next_status = time.monotonic() + s.status_every
         try:
             while True:
                 try:
-                    rc = proc.wait(timeout=s.poll)
+                    rc = proc.wait(timeout=min(s.poll, s.status_every or s.poll))
                     break
                 except subprocess.TimeoutExpired:
                     pass
+                if s.status_every and time.monotonic() >= next_status:
+                    next_status = time.monotonic() + s.status_every
+                    status = format_status(log_status(log))
+                    print(f"{which}: {status} ({format_duration(time.time() - started)})", flush=True)
                 if run_dir is None:
                     run_dir = self.note_run_dir(log, env_id, seed, started)
                 if s.prune and run_dir is not None:
@@ -804,6 +834,12 @@ class TrialRunner:
         if s.prune and not last:
             next_point = self.report(r, env_id, run_dir, next_point, upto_end=True)
         score = final_return(returns, s.last_n)
+        sps = log_status(log).get("sps")
+        print(
+            f"{which}: final return {score:.6g} over {plural(len(returns), 'episode')}"
+            f"{f', {sps:,} SPS' if sps else ''}, in {format_duration(time.time() - started)}",
+            flush=True,
+        )
         self.finished.append(normalise(score, env_id, s.reference))
         self.records.append(
             {"env_id": env_id, "seed": seed, "final_return": score, "normalised": self.finished[-1]}
@@ -988,6 +1024,9 @@ def parse_args(argv: list[str]):
     p.add_argument("--prune-points", type=int, default=10, help="points of each run's budget that are reported")
     p.add_argument("--poll", type=float, default=10.0, help="seconds between reads of a running run's returns")
     p.add_argument(
+        "--status-every", type=float, default=60.0, help="seconds between progress lines of a running run; 0: none"
+    )
+    p.add_argument(
         "--max-failures", type=int, default=3, help="stop this worker after this many failed trials in a row"
     )
     p.add_argument("--best-config", type=Path, help="where the best trial's TOML goes (default: CWD/best.toml)")
@@ -1010,6 +1049,8 @@ def parse_args(argv: list[str]):
         raise UsageError("--prune-warmup must be in [0, 1]")
     if not args.poll > 0:
         raise UsageError("--poll must be positive")
+    if args.status_every < 0:
+        raise UsageError("--status-every must be 0 or more")
     if args.test_seeds is not None and not args.test_seeds:
         raise UsageError("--test-seeds needs at least one seed")
     if not args.show:
@@ -1081,6 +1122,7 @@ def setup_study(args) -> Study:
         prune=args.prune,
         prune_points=args.prune_points,
         poll=args.poll,
+        status_every=args.status_every,
     )
 
 
@@ -1221,7 +1263,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             if "over the budget" not in attrs.get("failure", ""):
                 failures[0] += 1
-        print(f"trial {trial.number} {what} | {best_text} | {plural(left, 'trial')} left", flush=True)
+        eta = study_eta(study, left)
+        print(f"trial {trial.number} {what} | {best_text} | {plural(left, 'trial')} left{eta}", flush=True)
         if left == 0 or failures[0] >= args.max_failures:
             study.stop()
 

@@ -96,6 +96,8 @@ STANDIN = textwrap.dedent(
             writer.flush()
             with open(os.path.join(run_dir, "steps.txt"), "a") as f:
                 f.write(f"{step}\\n")
+            print(f"global_step={step}, episodic_return={value:.2f}", flush=True)
+            print(f"iteration {step // 100}, global_step={step}, SPS={5000 + step}, ETA=n/a", flush=True)
             time.sleep(args.sleep)
         writer.close()
 
@@ -365,6 +367,30 @@ def test_crashed_trial_is_failed_with_its_log_and_the_study_goes_on(standin: Pat
     assert "was started with other settings (seeds: [1] there, [1, 2] here)" in capsys.readouterr().err
 
 
+def test_progress_of_running_trials_and_the_time_the_study_has_left(standin: Path, tmp_path: Path, capsys):
+    more = ["--trials", "2", "--poll", "0.05", "--status-every", "0.2"]
+    extra = ["--", *FAST, "--total-timesteps", "1500", "--sleep", "0.1", "--good-on", "trial0"]
+    assert tune.main(tune_cmd(standin, tmp_path, "progress", *more, *extra)) == 0
+    lines = capsys.readouterr().out.splitlines()
+    status = [line for line in lines if line.startswith("trial 0 run 1/1 (Toy-v0 seed 1): step ")]
+    assert len(status) >= 2 and all(", last return 100.0 (0:00:0" in line for line in status), lines
+    steps = [int(line.split(": step ")[1].split()[0].rstrip(",").replace(",", "")) for line in status]
+    assert steps == sorted(steps) and 100 <= steps[0] < 1500
+    assert any(f", {5000 + step:,} SPS, " in line for line, step in zip(status, steps)), status
+    ended = [line for line in lines if " run 1/1 (Toy-v0 seed 1): final return " in line]
+    assert ended[0].startswith("trial 0 run 1/1 (Toy-v0 seed 1): final return 100 over 15 episodes, 6,500 SPS, in ")
+    assert ended[1].startswith("trial 1 run 1/1 (Toy-v0 seed 1): final return -100 over 15 episodes, 6,500 SPS")
+    # after the first trial: the one left at its pace; after the last: nothing to go
+    first = next(line for line in lines if line.startswith("trial 0 value 100"))
+    assert first.endswith(" a trial, 1 worker)") and "| 1 trial left, about 0:00:0" in first
+    assert next(line for line in lines if line.startswith("trial 1 value -100")).endswith("| 0 trials left")
+    study = load(tmp_path, "progress")
+    mean = sum(t.duration.total_seconds() for t in study.trials) / 2
+    assert tune.study_eta(study, 4) == f", about {tune.format_duration(4 * mean)} to go" + (
+        f" ({tune.format_duration(mean)} a trial, 1 worker)"
+    )
+
+
 def test_several_envs_are_averaged_as_normalised_scores(standin: Path, tmp_path: Path):
     from benchmark.report import read_reference
 
@@ -446,6 +472,9 @@ def test_real_study_and_its_config_reproduces_the_trial(tmp_path: Path, capsys):
     assert tune.main(argv) == 0
     out = capsys.readouterr().out
     assert "preset mujoco" in out and "fixed at 256 by the extra arguments" in out
+    # the script's own SPS, read from its log, when a run ends
+    ended = [line for line in out.splitlines() if line.startswith("trial 0 run 1/1 (Pendulum-v1 seed 1): final return")]
+    assert len(ended) == 1 and " over 5 episodes, " in ended[0] and " SPS, in 0:0" in ended[0], out
     study = load(tmp_path, "vsop-pendulum")
     assert len(by_state(study, "COMPLETE")) == 2
     best = study.best_trial
