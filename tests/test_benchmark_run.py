@@ -557,6 +557,28 @@ def test_ablation_preset_grid(tmp_path: Path):
     assert dry()[0].startswith(f"(cd {ROOT / 'grids' / 'ablation'} && ")
 
 
+def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
+    env = {**os.environ, "PYTHON": sys.executable}
+    cmd = ["bash", str(ROOT / "benchmark" / "mujoco_3m.sh"), "--dry-run", "--cwd", str(tmp_path)]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    commands = [line for line in result.stdout.splitlines() if line.startswith(("(cd ", "# "))]
+    assert len(commands) == 18 and all(c.endswith("--total-timesteps 3000000 --no-cuda)") for c in commands)
+    runs = [(c.split("--env-id ")[1].split()[0], c.split("--exp-name ")[1].split()[0]) for c in commands]
+    # seed by seed, env by env, the two scripts alternating
+    assert runs[:4] == [
+        ("Hopper-v4", "vsop_continuous"),
+        ("Hopper-v4", "ppo_continuous"),
+        ("Walker2d-v4", "vsop_continuous"),
+        ("Walker2d-v4", "ppo_continuous"),
+    ]
+    # the runs already exported to the committed results are not run again
+    committed = ROOT / "benchmark" / "results" / "mujoco_3m" / "runs"
+    exported = len(list(committed.glob("*.csv.gz"))) if committed.is_dir() else 0
+    assert f", {exported} exported to benchmark/results/mujoco_3m/runs, " in result.stdout
+    assert sum(c.startswith("# exported, would skip: ") for c in commands) == exported
+
+
 def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     """vsop_continuous.py itself: a grid stopped halfway and started again ends with every run at its full budget."""
     from benchmark import common, report
