@@ -100,8 +100,9 @@ counts towards the budget).
 Output: while a run goes, a line every `--status-every` seconds (its step,
 SPS and latest return, from its log), and one when it ends (its final return
 and SPS); one line per finished trial (its value, the best so far, the trials
-left and, once a trial has run, about how long they may take); at the end, or with `--show` (which runs nothing), the best trial, and
-its hyperparameters as a TOML file for the script's `--config`
+left and, once a trial has run, about how long they may take); at the end,
+or with `--show` (which runs nothing), the best trial, and its
+hyperparameters as a TOML file for the script's `--config`
 (`--best-config`, default CWD/best.toml): the base config, the fixed
 dimensions and the searched values, so `SCRIPT --config best.toml` reproduces
 the trial's hyperparameters.  `--plots DIR` writes Optuna's optimisation
