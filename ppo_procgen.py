@@ -104,7 +104,7 @@ class Args:
     """the number of parallel environments"""
     num_steps: int = 256
     """the number of steps to run in each environment per rollout"""
-    anneal_lr: bool = True
+    anneal_lr: bool = False
     """anneal the learning rate linearly to 0"""
     gamma: float = 0.999
     """the discount factor gamma"""

@@ -11,9 +11,11 @@ which VSOP estimates with the one action the policy took, relu(A) grad log pi(a_
 integral is a Monte-Carlo estimate over actions drawn uniformly from A, so the critic is Q(s, a), a
 network of the observation and the action, and V(s) is the mean of Q(s, a) over actions drawn from pi.
 Each iteration fits the critic to the GAE returns first, then the actor to
--vol(A) * mean(relu(Q(s, a_i) - V(s)) * pi(a_i | s)), each with an optimiser of its own. Dropout (with
-Thompson sampling) and spectral normalisation are there as in vsop_continuous.py, off by default as in
-Table 3. `diff vsop_continuous.py rmpg_continuous.py` shows what the all-actions estimator changes.
+-vol(A) * mean(relu(Q(s, a_i) - V(s)) * pi(a_i | s)), each with an optimiser of its own; one set of uniform
+actions a_i serves every state of an iteration, as in the authors' code. Spectral normalisation of the
+hidden layers is on by default, as in the authors' code (the all-actions column of Table 2 is VSOP with all
+actions; Table 3 has no row for it); dropout (with Thompson sampling) is there as in vsop_continuous.py,
+off by default as in Table 3. `diff vsop_continuous.py rmpg_continuous.py` shows what the all-actions estimator changes.
 
 Usage:
     python rmpg_continuous.py --env-id Hopper-v4
@@ -154,8 +156,8 @@ class Args:
     """activation of the hidden layers"""
     dropout_rate: float = 0.0
     """dropout rate after every hidden activation"""
-    spectral_norm: bool = False
-    """spectrally normalise the hidden layers of actor and critic"""
+    spectral_norm: bool = True
+    """spectrally normalise the hidden layers of actor and critic (as the authors' code; Table 3 has no row)"""
     num_weight_decay: float = 2048.0
     """N in the weight decay (1 - p) / (2 N) of the dropout prior; inf gives Adam without decay"""
     thompson: bool = False
@@ -374,9 +376,11 @@ def action_box(env_id: str) -> tuple[np.ndarray, np.ndarray]:
 def all_actions_weights(
     agent: Agent, obs: torch.Tensor, low: torch.Tensor, high: torch.Tensor, args: Args
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """mc_samples actions a_i per state, uniform on the box [low, high], and the weights of their densities in
-    rmpg_loss, vol(A) relu(Q(s, a_i) - V(s)), V(s) from mc_samples actions drawn from pi; shaped [states, samples]."""
-    uniform = low + (high - low) * torch.rand(obs.shape[0], args.mc_samples, low.shape[-1], device=obs.device)
+    """mc_samples actions a_i, uniform on the box [low, high] and the same for every state (the authors' scheme),
+    and the weights of their densities in rmpg_loss, vol(A) relu(Q(s, a_i) - V(s)), V(s) from mc_samples actions
+    drawn from pi; shaped [states, samples]."""
+    shared = low + (high - low) * torch.rand(args.mc_samples, low.shape[-1], device=obs.device)
+    uniform = shared.expand(obs.shape[0], -1, -1)
     with torch.no_grad(), fixed_spectral_norm(agent):
         value = agent.expected_q(obs, args.mc_samples)
         q = torch.stack([agent.q_value(obs, uniform[:, i]) for i in range(args.mc_samples)], 1)

@@ -144,14 +144,19 @@ class Args:
     """N in the weight decay (1 - p) / (2 N) of the dropout prior; inf gives Adam without decay"""
     thompson: bool = True
     """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""
+    posterior_values: bool = False
+    """compute the values for GAE as posterior samples (dropout on, one mask across the value chunks); by default
+    they are deterministic (dropout off), which is what the authors' code computed for the published curves"""
     num_advantage_samples: int = 1
-    """the number of posterior value samples averaged for GAE"""
+    """the number of posterior value samples averaged for GAE (with --posterior-values)"""
 
 
 def validate_algorithm_args(args: Args) -> None:
     """Reject settings of this algorithm that cannot train (validate_args checks the ones all scripts share)."""
     if args.num_advantage_samples <= 0:
         raise UsageError(f"--num-advantage-samples must be positive, got {args.num_advantage_samples}")
+    if args.num_advantage_samples > 1 and not args.posterior_values:
+        raise UsageError("--num-advantage-samples > 1 needs --posterior-values (deterministic values are all alike)")
     if not args.num_weight_decay > 0:
         raise UsageError(f"--num-weight-decay must be positive, got {args.num_weight_decay}")
     if not 0 <= args.dropout_rate < 1:
@@ -514,7 +519,9 @@ def rollout_and_advantages(
     """Collect a rollout and its GAE advantages.
 
     With Thompson sampling the network stays in training mode, so each step acts under a freshly sampled
-    dropout mask, i.e. a fresh sample of the policy from the posterior.
+    dropout mask, i.e. a fresh sample of the policy from the posterior. The values are computed with dropout
+    off (the mode the authors' loop leaves the network in after each step's test-env action), or as posterior
+    samples with --posterior-values.
     """
     agent.train(args.thompson)
     # one power iteration of the normalised layer for the whole rollout and its value samples
@@ -522,6 +529,7 @@ def rollout_and_advantages(
         # the dropout masks of every step, drawn at once
         with presampled_masks(agent, args.num_steps, device):
             batch = collect_rollout(agent, envs, test_envs, args, device, on_episode)
+        agent.train(args.posterior_values)
         batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))
     batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
     return batch

@@ -305,7 +305,7 @@ def plain_rmpg_update(agent, batch, args, low, high):
             torch.nn.utils.clip_grad_norm_(critic_params, args.max_grad_norm)
             critic_optimizer.step()
     with torch.no_grad():
-        uniform = low + (high - low) * torch.rand(n, k, low.shape[0])
+        uniform = (low + (high - low) * torch.rand(k, low.shape[0])).expand(n, -1, -1)
         mean, std = agent.actor_mean(obs), agent.actor_logstd.exp()
         value = torch.zeros(n)
         for _ in range(k):

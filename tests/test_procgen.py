@@ -45,7 +45,11 @@ def test_defaults_are_table_8_and_the_protocol():
     )
     assert not v.anneal_lr and v.spectral_norm and v.thompson and v.relu_advantage
     assert (p.learning_rate, p.gae_lambda, p.ent_coef, p.clip_coef) == (5e-4, 0.95, 0.01, 0.2)
-    assert p.anneal_lr and p.norm_adv and p.clip_vloss
+    assert p.norm_adv and p.clip_vloss
+    # Table 8 is silent on annealing: off, as the authors' ppo_procgen.py and CleanRL's
+    assert not p.anneal_lr
+    # the authors' loop computes the GAE values in eval mode: deterministic values by default
+    assert not v.posterior_values
 
 
 @pytest.mark.parametrize("name", SCRIPTS)

@@ -25,18 +25,29 @@ def test_defaults_are_the_table_3_rmpg_column():
         **dict(total_timesteps=3_000_000, num_envs=1, num_steps=2048, learning_rate=2e-4, anneal_lr=True),
         **dict(adam_eps=1e-8, gamma=0.99, gae_lambda=0.60, num_minibatches=4, update_epochs=10, ent_coef=0.0),
         **dict(vf_coef=0.5, max_grad_norm=6.4, norm_obs=True, norm_reward=True, width=256, activation="relu"),
-        **dict(dropout_rate=0.0, num_weight_decay=2048.0, spectral_norm=False, thompson=False),
+        **dict(dropout_rate=0.0, num_weight_decay=2048.0, thompson=False),
     }
     args = rmpg.Args()
     assert {key: getattr(args, key) for key in table_3} == table_3
     assert (args.mc_samples, args.value_samples) == (100, 200)  # as the authors' code
+    # Table 3 has no spectral-norm row; the authors' rmpg_mujoco.py normalises all four hidden layers
+    assert args.spectral_norm
+    agent = rmpg.Agent(3, 1, make_args())
+    assert sum(isinstance(m, rmpg.SpectralNorm) for m in agent.modules()) == 4
+    assert not any(isinstance(net[-1], rmpg.SpectralNorm) for net in (agent.critic, agent.actor_mean))
+    # README, "Differences from the authors' code", rmpg_continuous.py, value coefficient: it multiplies the
+    # critic's loss (Table 3's 0.5); theirs is parsed and unused
+    assert args.vf_coef == 0.5
+    # README, "Differences from the authors' code", rmpg_continuous.py, gradient clipping: Table 3's 6.4,
+    # applied to each network (the equivalence test's plain update clips each network at it)
+    assert args.max_grad_norm == 6.4
     optimizer = rmpg.make_optimizer(rmpg.Agent(3, 1, make_args()), args)
     assert [group["weight_decay"] for group in optimizer.param_groups] == pytest.approx([1 / 4096] * 2)  # 2.4e-4
 
 
 def test_critic_is_q_of_observation_and_action():
-    agent = rmpg.Agent(3, 2, make_args(width=8))
-    assert agent.critic[0].in_features == 5 and agent.actor_mean[0].in_features == 3
+    agent = rmpg.Agent(3, 2, make_args(width=8)).eval()  # no power iteration between the two passes
+    assert agent.critic[0].layer.in_features == 5 and agent.actor_mean[0].layer.in_features == 3
     obs, action = torch.randn(4, 3), torch.randn(4, 2)
     assert torch.equal(agent.q_value(obs, action), agent.critic(torch.cat([obs, action], 1)).squeeze(-1))
     # one AdamW, a parameter group per network: the critic's, then the actor's
@@ -94,10 +105,24 @@ def test_monte_carlo_all_actions_objective_converges_to_the_quadrature():
         loss, pg_loss, _ = rmpg.minibatch_loss(agent, obs, uniform, weights, args, "actor")
         assert loss.item() == pg_loss.item()  # no entropy bonus by default
         terms = weights * rmpg.gaussian_log_prob(uniform, torch.tensor(mu), torch.tensor(math.log(sigma))).exp()
-        standard_error = terms.std().item() / math.sqrt(terms.numel())
+        # one set of actions for every state (the states are alike here): the samples of one state are all there is
+        standard_error = terms[0].std().item() / math.sqrt(samples)
         errors.append(abs(-pg_loss.item() - integral))
         assert errors[-1] < 4 * standard_error
-    assert errors[1] < errors[0] and errors[1] < 2e-3
+    assert errors[1] < errors[0] and errors[1] < 5e-3
+
+
+def test_one_set_of_uniform_actions_serves_every_state():
+    # the authors' scheme, which made Table 2's all-actions column: the Monte-Carlo actions of an update are drawn
+    # once, on the box, and every state's integral uses them; the weights still differ by state
+    args = make_args(width=8, mc_samples=5, value_samples=3)
+    torch.manual_seed(0)
+    agent = rmpg.Agent(3, 2, args)
+    low, high = torch.tensor([-1.0, 0.0]), torch.tensor([1.0, 3.0])
+    uniform, weights = rmpg.all_actions_weights(agent, torch.randn(6, 3), low, high, args)
+    assert uniform.shape == (6, 5, 2) and (uniform == uniform[0]).all()
+    assert (uniform[0, :, 0] != uniform[0, 0, 0]).any() and (uniform >= low).all() and (uniform <= high).all()
+    assert weights.shape == (6, 5) and not torch.allclose(weights, weights[0])
 
 
 def test_critic_is_fitted_before_the_actor_within_an_iteration(monkeypatch):
@@ -138,7 +163,8 @@ def test_critic_is_fitted_before_the_actor_within_an_iteration(monkeypatch):
     # six critic steps (3 epochs x 2 minibatches), each with gradients for the critic only, then six for the actor
     assert steps == [(True, False)] * 6 + [(False, True)] * 6
     # the actor's weights came from the fitted critic, which the actor's epochs left as it was
-    final = agent.critic.state_dict()
+    # (its parameters: the weights' computation runs a power iteration of the spectral norm's u and v)
+    final = dict(agent.critic.named_parameters())
     assert all(torch.equal(seen["critic"][k], final[k]) for k in final)
     assert not all(torch.equal(initial[k], final[k]) for k in final)
 
