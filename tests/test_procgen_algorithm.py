@@ -345,3 +345,25 @@ def test_one_iteration_equals_the_reference(name):
         assert torch.allclose(state[key], reference[key].detach(), rtol=1e-4, atol=1e-5), key
     assert not torch.allclose(initial["actor.weight"], state["actor.weight"])
     assert math.isfinite(losses[0])
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_training_and_test_envs_are_seeded_from_the_seed(name, monkeypatch, tmp_path):
+    # README, "Differences from the authors' code", both ProcGen scripts, env seeds: from --seed (the authors'
+    # ProcgenEnv draws a fresh seed per run); levels as theirs: 200 from level 0 for training, all for testing
+    script = SCRIPTS[name]
+    monkeypatch.chdir(tmp_path)
+    calls = []
+
+    class Made(Exception):
+        pass
+
+    def recording_make_envs(args, num_levels, seed, scale_rewards=False):
+        calls.append((num_levels, args.start_level if num_levels else 0, seed, scale_rewards))
+        if len(calls) == 2:
+            raise Made
+
+    monkeypatch.setattr(script, "make_envs", recording_make_envs)
+    with pytest.raises(Made):
+        script.main(make_args(script, seed=7))
+    assert calls == [(200, 0, 7, True), (0, 0, 10_007, False)]
