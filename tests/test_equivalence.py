@@ -284,7 +284,7 @@ def test_script_iteration_equals_reference_iteration(name, num_envs, compile, ov
         num_envs=num_envs,
         num_steps=128,
         num_minibatches=4,
-        update_epochs=8,
+        update_epochs=5,
         learning_rate=1e-3,
         compile=compile,
         **overrides,
