@@ -160,7 +160,7 @@ class Args:
     """spectrally normalise the hidden layers of actor and critic (as the authors' code; Table 3 has no row)"""
     num_weight_decay: float = 2048.0
     """N in the weight decay (1 - p) / (2 N) of the dropout prior; inf gives Adam without decay"""
-    thompson: bool = False
+    thompson: bool = True
     """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""
     num_advantage_samples: int = 1
     """the number of posterior value samples averaged for GAE"""

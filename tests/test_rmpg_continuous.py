@@ -25,13 +25,15 @@ def test_defaults_are_the_table_3_rmpg_column():
         **dict(total_timesteps=3_000_000, num_envs=1, num_steps=2048, learning_rate=2e-4, anneal_lr=True),
         **dict(adam_eps=1e-8, gamma=0.99, gae_lambda=0.60, num_minibatches=4, update_epochs=10, ent_coef=0.0),
         **dict(vf_coef=0.5, max_grad_norm=6.4, norm_obs=True, norm_reward=True, width=256, activation="relu"),
-        **dict(dropout_rate=0.0, num_weight_decay=2048.0, thompson=False),
+        **dict(dropout_rate=0.0, num_weight_decay=2048.0),
     }
     args = rmpg.Args()
     assert {key: getattr(args, key) for key in table_3} == table_3
     assert (args.mc_samples, args.value_samples) == (100, 200)  # as the authors' code
     # Table 3 has no spectral-norm row; the authors' rmpg_mujoco.py normalises all four hidden layers
     assert args.spectral_norm
+    # nor a Thompson-sampling row: on, as theirs (without dropout, the rollout's one power iteration is all it does)
+    assert args.thompson
     agent = rmpg.Agent(3, 1, make_args())
     assert sum(isinstance(m, rmpg.SpectralNorm) for m in agent.modules()) == 4
     assert not any(isinstance(net[-1], rmpg.SpectralNorm) for net in (agent.critic, agent.actor_mean))
