@@ -45,7 +45,11 @@ def test_defaults_are_table_8_and_the_protocol():
     )
     assert not v.anneal_lr and v.spectral_norm and v.thompson and v.relu_advantage
     assert (p.learning_rate, p.gae_lambda, p.ent_coef, p.clip_coef) == (5e-4, 0.95, 0.01, 0.2)
-    assert p.anneal_lr and p.norm_adv and p.clip_vloss
+    assert p.norm_adv and p.clip_vloss
+    # Table 8 is silent on annealing: off, as the authors' ppo_procgen.py and CleanRL's
+    assert not p.anneal_lr
+    # the authors' loop computes the GAE values in eval mode: deterministic values by default
+    assert not v.posterior_values
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -204,7 +208,8 @@ def test_no_reset_step_enters_the_batch(name):
             for i in range(args.num_steps - 1):
                 assert t[i + 1, e] == (0 if batch.dones[i, e] else t[i, e] + 1)
     assert envs.env.reset_steps > 0
-    # episodes report their raw returns and lengths, once each
+    # episodes report their raw returns and lengths, once each: README, "Differences from the authors' code",
+    # episodes logged (every one) and environments (EnvPool's reset steps left out)
     assert episodes and all(kind == "charts" and ret == length for kind, ret, length in episodes)
     assert sorted({length for _, _, length in episodes}) == [3, 5, 7]
     assert sum(1 for *_, length in episodes if length == 3) == 16 // 3  # env 0: 16 transitions, 5 episodes
