@@ -404,7 +404,9 @@ def minibatch_loss(
 
 
 def compile_loss(args: Args, device: torch.device):
-    """minibatch_loss, compiled by torch.compile unless --no-compile (or no C++ compiler for the CPU)."""
+    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
     if not args.compile:
         return minibatch_loss
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
@@ -420,7 +422,22 @@ def compile_loss(args: Args, device: torch.device):
     # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
-    return torch.compile(minibatch_loss, dynamic=False)
+    compiled = torch.compile(minibatch_loss, dynamic=False)
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        try:
+            return compiled(*inputs)
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            print(
+                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
+            compiled = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
 
 
 def update(
@@ -904,7 +921,8 @@ def save_checkpoint(
             "python": random.getstate(),
             "numpy": np.random.get_state(),
             "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
         },
         "global_step": global_step,
         "iteration": iteration,
@@ -923,8 +941,28 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
         random.setstate(state["rng"]["python"])
         np.random.set_state(state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
-        if torch.cuda.is_available() and state["rng"]["cuda"]:
-            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+        if torch.cuda.is_initialized():  # the run uses a GPU
+            restore_cuda_rng(state["rng"])
+
+
+def restore_cuda_rng(rng: dict) -> None:
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
+    else:
+        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
+
+
+def seed_from_state(cpu_state: torch.Tensor) -> int:
+    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
+    CPU generator is left as it is."""
+    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -948,9 +986,15 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
 
 
 def select_device(args: Args) -> torch.device:
-    if args.cuda and torch.cuda.is_available():
+    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
+    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
+    graph capture at every step), taking memory on a GPU that the run does not use."""
+    if not args.cuda:
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        return torch.device("cpu")
+    if torch.cuda.is_available():
         return torch.device("cuda")
-    if args.cuda and "--cuda" in sys.argv:
+    if "--cuda" in sys.argv:
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     return torch.device("cpu")
 

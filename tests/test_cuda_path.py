@@ -1,0 +1,221 @@
+"""The CUDA path, tested on the CPU: CUDA's RNG in checkpoints, CUDA's initialisation in a --no-cuda run,
+torch.compile without its toolchain and the update's finiteness check.
+
+A machine with GPUs is simulated where the code asks about them: torch's own functions are replaced by ones
+that answer as such a machine would and record what is done to its generator, and CUDA's initialisation is
+recorded and fails.
+"""
+
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+from tests.harness import ROOT, load_script, run_dirs
+
+SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
+# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+MODULES = {name: load_script(name) for name in SCRIPTS}
+vsop = MODULES["vsop_continuous"]
+ONE_PER_FAMILY = [vsop, MODULES["vsop_procgen"]]
+torch.set_num_threads(1)
+
+
+def cuda_state(fill: int) -> torch.Tensor:
+    """A stand-in for a CUDA generator's state (a ByteTensor of its seed and offset)."""
+    return torch.full((16,), fill, dtype=torch.uint8)
+
+
+@pytest.fixture
+def two_visible_gpus(monkeypatch):
+    """A machine with two GPUs, visible unless CUDA_VISIBLE_DEVICES is empty; returns the list of CUDA
+    initialisations, each of which fails."""
+    inits = []
+
+    def cuda_init():
+        inits.append(True)
+        raise RuntimeError("CUDA was initialised")
+
+    def device_count() -> int:
+        return 0 if os.environ.get("CUDA_VISIBLE_DEVICES") == "" else 2
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
+    monkeypatch.setattr(torch._C, "_cuda_init", cuda_init)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: device_count() > 0)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "device_count", device_count)
+    return inits
+
+
+@pytest.fixture
+def running_on_one_gpu(monkeypatch):
+    """A process training on the only GPU of its machine; returns the calls made to that GPU's generator."""
+    calls = []
+
+    def set_rng_state(state, device="cuda"):
+        if torch.device(device).index not in (None, 0):
+            raise RuntimeError("CUDA error: invalid device ordinal")
+        calls.append(("set_rng_state", state))
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "device_count", lambda: 1)
+        monkeypatch.setattr(module, "set_rng_state", set_rng_state)
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state(7))
+    monkeypatch.setattr(torch.cuda, "manual_seed", lambda seed: calls.append(("manual_seed", seed)))
+    return calls
+
+
+def main_in(module, argv: list[str], folder) -> int:
+    """module.main(module.parse_args(argv)) with folder as the working directory; main's signal handlers are
+    put back afterwards."""
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        return module.main(module.parse_args(argv))
+    finally:
+        os.chdir(cwd)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2", "--update-epochs", "1"]
+SMOKE += ["--checkpoint-every", "256", "--no-compile", "--no-cuda", "--no-progress"]
+
+
+def test_a_no_cuda_run_never_initialises_cuda_and_resumes_a_checkpoint_of_two_gpus(tmp_path, two_visible_gpus):
+    assert main_in(vsop, [*SMOKE, "--total-timesteps", "512"], tmp_path) == 0
+    assert two_visible_gpus == []  # two iterations, two checkpoints, and CUDA was never initialised
+    assert os.environ["CUDA_VISIBLE_DEVICES"] == ""  # hidden from the env workers too
+    (run_dir,) = run_dirs(tmp_path)
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["rng"]["cuda"] is None
+
+    # a checkpoint as earlier versions wrote it on a machine with two GPUs: the state of each
+    state["rng"]["cuda"] = [cuda_state(1), cuda_state(2)]
+    torch.save(state, run_dir / "checkpoint.pt")
+    assert main_in(vsop, ["--resume", str(run_dir), "--total-timesteps", "768", "--no-progress"], tmp_path) == 0
+    assert two_visible_gpus == []
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["global_step"] == 768
+
+
+def restore_into_a_new_agent(state: dict) -> None:
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
+    agent = vsop.Agent(11, 3, args)
+    envs = vsop.make_envs(args, 1)
+    try:
+        vsop.restore_checkpoint(state, agent, vsop.make_optimizer(agent, args), envs)
+    finally:
+        envs.close()
+
+
+def checkpoint_with_cuda_state(cuda) -> dict:
+    """A checkpoint of vsop_continuous.py written by save_checkpoint, with the CUDA state replaced by `cuda`."""
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
+    agent = vsop.Agent(11, 3, args)
+    state = {
+        "agent": agent.state_dict(),
+        "optimizer": vsop.make_optimizer(agent, args).state_dict(),
+        "env_statistics": {},
+        "rng": {"python": vsop.random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
+    }
+    state["rng"]["cuda"] = cuda
+    return state
+
+
+def test_a_checkpoint_of_two_gpus_resumes_on_one_with_the_state_of_the_first(running_on_one_gpu):
+    restore_into_a_new_agent(checkpoint_with_cuda_state([cuda_state(1), cuda_state(2)]))
+    ((call, saved),) = running_on_one_gpu  # one call, for the current device: no second device to fail on
+    assert call == "set_rng_state" and torch.equal(saved, cuda_state(1))
+
+
+def test_a_run_on_cuda_saves_and_restores_the_state_of_its_gpu(tmp_path, running_on_one_gpu):
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
+    agent = vsop.Agent(11, 3, args)
+    envs = vsop.make_envs(args, 1)
+    path = tmp_path / "checkpoint.pt"
+    vsop.save_checkpoint(path, agent, vsop.make_optimizer(agent, args), vsop.env_statistics(envs, args), args, 0, 0)
+    envs.close()
+    state = torch.load(path, weights_only=False)
+    assert torch.equal(state["rng"]["cuda"], cuda_state(7))
+    restore_into_a_new_agent(state)
+    ((call, saved),) = running_on_one_gpu
+    assert call == "set_rng_state" and torch.equal(saved, cuda_state(7))
+
+
+@pytest.mark.parametrize("saved", [None, []], ids=["none", "earlier versions' empty list"])
+def test_a_cpu_checkpoint_resumed_on_cuda_seeds_cuda_from_its_cpu_state(running_on_one_gpu, saved):
+    generator = torch.Generator().manual_seed(5)  # torch.manual_seed would seed the simulated GPU too
+    torch.rand(3, generator=generator)
+    torch.set_rng_state(generator.get_state())
+    state = checkpoint_with_cuda_state(saved)
+    restore_into_a_new_agent(state)
+    assert running_on_one_gpu == [("manual_seed", vsop.seed_from_state(state["rng"]["torch"]))]
+    assert torch.equal(torch.get_rng_state(), state["rng"]["torch"])  # the CPU stream goes on as saved
+
+
+@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
+def test_the_seed_comes_from_the_cpu_state_and_leaves_the_cpu_stream_alone(module):
+    torch.manual_seed(1)  # the seed of a run: its first iteration's CUDA stream comes from this seed
+    first = torch.get_rng_state()
+    torch.rand(100)  # an iteration later
+    later = torch.get_rng_state()
+    seeds = module.seed_from_state(first), module.seed_from_state(later), module.seed_from_state(later.clone())
+    assert seeds[1] == seeds[2] and len({seeds[0], seeds[1], 1}) == 3
+    assert all(0 <= seed < 2**63 for seed in seeds)
+    assert torch.equal(torch.get_rng_state(), later)
+
+
+@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
+def test_restore_cuda_rng_of_each_family(module, running_on_one_gpu):
+    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
+    module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
+    module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
+    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
+        ("set_rng_state", 3),
+        ("set_rng_state", 5),
+        ("manual_seed", module.seed_from_state(torch.get_rng_state())),
+    ]
+
+
+# ---------------------------------------------------------------- torch.compile without its toolchain
+
+
+def vsop_minibatch(args):
+    torch.manual_seed(0)
+    agent = vsop.Agent(11, 3, args)
+    obs, actions, advantages, returns = torch.randn(16, 11), torch.randn(16, 3), torch.randn(16), torch.randn(16)
+    return agent, obs, actions, advantages, returns
+
+
+def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompiled(monkeypatch, capsys):
+    """As on a CUDA machine without Triton's C compiler or Python.h: the up-front check passes, and inductor
+    fails to build the first compiled call (here: the C++ compiler it is given does not work)."""
+    import torch._inductor.config
+
+    monkeypatch.setattr(torch._inductor.config.cpp, "cxx", (None, "false"))
+    monkeypatch.setattr(torch._inductor.config, "fx_graph_cache", False)
+    torch._dynamo.reset()  # nothing compiled before in this process is reused
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
+    loss_fn = vsop.compile_loss(args, torch.device("cpu"))
+    assert loss_fn is not vsop.minibatch_loss and capsys.readouterr().err == ""
+
+    agent, *minibatch = vsop_minibatch(args)
+    first = loss_fn(agent, *minibatch, args)
+    (warning,) = capsys.readouterr().err.splitlines()
+    assert warning.startswith("warning: torch.compile failed (") and "InvalidCxxCompiler" in warning
+    assert warning.endswith(
+        "running uncompiled (it needs a C compiler and Python's headers on CUDA, "
+        "a C++ compiler on the CPU; or pass --no-compile)"
+    )
+    eager_agent, *eager_minibatch = vsop_minibatch(args)
+    eager = vsop.minibatch_loss(eager_agent, *eager_minibatch, args)
+    assert all(torch.equal(a, b) for a, b in zip(first, eager))  # the same call, uncompiled
+    first[0].backward()
+    loss_fn(agent, *minibatch, args)
+    assert capsys.readouterr().err == ""  # warned once; no second attempt
+    torch._dynamo.reset()
