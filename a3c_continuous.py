@@ -383,10 +383,23 @@ def compile_loss(args: Args, device: torch.device):
     return loss_fn
 
 
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
+
+
 def update(
     agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
 ) -> dict[str, torch.Tensor]:
-    """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient.
+    """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
     loss_fn is minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
     """
@@ -400,6 +413,7 @@ def update(
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
     params = list(agent.parameters())
+    losses, grad_norms = [], []  # of every minibatch, for check_finite
     for _ in range(args.update_epochs):
         # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
         perm = torch.randperm(batch_size, device=device)
@@ -415,10 +429,10 @@ def update(
                 p.grad = None
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
-            if not torch.isfinite(loss + grad_norm):  # one check for both
-                name = "loss" if not torch.isfinite(loss) else "gradient norm"
-                raise Diverged(f"non-finite {name} at iteration {iteration}")
+            losses.append(loss.detach())
+            grad_norms.append(grad_norm)
             optimizer.step()
+    check_finite(losses, grad_norms, iteration)
     with torch.no_grad():
         logratio = logprob - mb_old_logprobs
         approx_kl = ((logratio.exp() - 1) - logratio).mean()

@@ -553,11 +553,24 @@ def compile_loss(args: Args, device: torch.device):
     return loss_fn
 
 
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
+
+
 def update(
     agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
 ) -> dict[str, torch.Tensor]:
     """The critic first, then the actor: update_epochs passes of minibatch steps over the flattened batch for
-    each; stops on a non-finite loss or gradient.
+    each; Diverged on a non-finite loss or gradient.
 
     The critic Q(s, a) regresses on the lambda-returns. Then, with the fitted critic, the weights of the actor's
     all-actions loss are computed once for every state of the batch (all_actions_weights), and the actor's
@@ -572,6 +585,7 @@ def update(
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
     params = list(agent.parameters())
+    losses, grad_norms = [], []  # of every minibatch, for check_finite
 
     def fit(part: str, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
         for _ in range(args.update_epochs):
@@ -586,9 +600,8 @@ def update(
                 loss.backward()
                 # only the network of this part has gradients: the norm, the clipping and the step are its alone
                 grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
-                if not torch.isfinite(loss + grad_norm):  # one check for both
-                    name = "loss" if not torch.isfinite(loss) else "gradient norm"
-                    raise Diverged(f"non-finite {name} at iteration {iteration}")
+                losses.append(loss.detach())
+                grad_norms.append(grad_norm)
                 optimizer.step()
         return stats
 
@@ -596,6 +609,7 @@ def update(
     low, high = (torch.as_tensor(bound, dtype=torch.float32, device=device) for bound in action_box(args.env_id))
     uniform, weights = all_actions_weights(agent, obs, low, high, args)
     pg_loss, entropy_loss = fit("actor", obs, uniform, weights)
+    check_finite(losses, grad_norms, iteration)
     with torch.no_grad():  # how far the actor moved from the policy of the rollout
         logratio = agent.log_prob_entropy(obs, actions)[0] - batch.logprobs.reshape(-1)
         approx_kl = ((logratio.exp() - 1) - logratio).mean()

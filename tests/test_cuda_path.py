@@ -6,6 +6,8 @@ that answer as such a machine would and record what is done to its generator, an
 recorded and fails.
 """
 
+import dataclasses
+import math
 import os
 import signal
 
@@ -219,3 +221,85 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
     loss_fn(agent, *minibatch, args)
     assert capsys.readouterr().err == ""  # warned once; no second attempt
     torch._dynamo.reset()
+
+
+# ---------------------------------------------------------------- the update's finiteness check
+
+
+def tiny_setup(module, num_minibatches: int):
+    """An agent, its optimiser, arguments of 2 epochs over num_minibatches, and a made-up batch of 16 steps."""
+    steps, procgen = 16, module.SCRIPT.endswith("_procgen")
+    args = module.Args(progress=False, cuda=False, num_steps=steps, num_envs=1, update_epochs=2, compile=False)
+    args = dataclasses.replace(args, num_minibatches=num_minibatches, **({} if procgen else {"env_id": "Pendulum-v1"}))
+    torch.manual_seed(0)
+    agent = module.Agent(15, args) if procgen else module.Agent(3, 1, args)
+    common = dict(logprobs=torch.full((steps, 1), -1.0), rewards=None, dones=None, next_obs=None)
+    common.update(values=np.zeros((steps, 1)), advantages=np.linspace(-1, 1, steps).reshape(steps, 1))
+    if procgen:
+        obs = torch.randint(0, 256, (steps, 1, 3, 64, 64), dtype=torch.uint8)
+        batch = module.Batch(obs=obs, actions=torch.randint(0, 15, (steps, 1)), **common)
+    else:
+        batch = module.Batch(
+            obs=torch.randn(steps, 1, 3), actions=torch.randn(steps, 1, 1), terminated=None, final_obs=[], **common
+        )
+    return agent, module.make_optimizer(agent, args), args, batch
+
+
+@pytest.fixture
+def host_reads(monkeypatch):
+    """The names of the calls that read a tensor's value on the host (each one a synchronisation on a GPU)."""
+    reads = []
+
+    def counting(name):
+        original = getattr(torch.Tensor, name)
+
+        def read(self, *a):
+            reads.append(name)
+            return original(self, *a)
+
+        return read
+
+    for name in ("__bool__", "item", "__int__", "__float__", "tolist"):
+        monkeypatch.setattr(torch.Tensor, name, counting(name))
+    return reads
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_an_update_reads_one_value_on_the_host_however_many_minibatches(name, host_reads):
+    module = MODULES[name]
+    for num_minibatches in (2, 8):
+        agent, optimizer, args, batch = tiny_setup(module, num_minibatches)
+        host_reads.clear()
+        module.update(agent, optimizer, batch, args, 1)
+        assert host_reads == ["__bool__"], num_minibatches  # the one check of check_finite
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_an_update_with_a_non_finite_loss_raises_diverged(name):
+    module = MODULES[name]
+    agent, optimizer, args, batch = tiny_setup(module, 4)
+    calls = []
+
+    def loss_nan_at_the_third_call(*inputs):
+        outputs = module.minibatch_loss(*inputs)
+        calls.append(True)
+        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
+
+    with pytest.raises(module.Diverged, match=r"^non-finite loss at iteration 7$"):
+        module.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
+    assert len(calls) == (16 if name == "rmpg_continuous" else 8)  # every minibatch ran: one check, at the end
+
+
+@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
+def test_check_finite_names_the_first_non_finite_minibatch(module):
+    def check(losses, grad_norms):
+        module.check_finite([torch.tensor(x) for x in losses], [torch.tensor(x) for x in grad_norms], 4)
+
+    check([1.0, -2.0, 3e38], [0.5, 1e30, 0.0])  # large but finite
+    for losses, grad_norms, name in [
+        ([1.0, math.nan, math.nan], [1.0, 2.0, math.nan], "loss"),
+        ([1.0, 2.0, math.nan], [1.0, math.inf, math.nan], "gradient norm"),  # the loss of minibatch 2 came later
+        ([-math.inf], [math.nan], "loss"),
+    ]:
+        with pytest.raises(module.Diverged, match=rf"^non-finite {name} at iteration 4$"):
+            check(losses, grad_norms)
