@@ -1,5 +1,6 @@
 """The CUDA path, tested on the CPU: CUDA's RNG in checkpoints, CUDA's initialisation in a --no-cuda run,
-torch.compile without its toolchain and the update's finiteness check.
+torch.compile without its toolchain, the update's finiteness check, and benchmark/gpu_check.py with the CPU as
+its device (where it must pass) and with a fault planted (where it must fail).
 
 A machine with GPUs is simulated where the code asks about them: torch's own functions are replaced by ones
 that answer as such a machine would and record what is done to its generator, and CUDA's initialisation is
@@ -7,6 +8,7 @@ recorded and fails.
 """
 
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -15,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from benchmark import gpu_check
 from tests.harness import ROOT, load_script, run_dirs
 
 SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
@@ -303,3 +306,72 @@ def test_check_finite_names_the_first_non_finite_minibatch(module):
     ]:
         with pytest.raises(module.Diverged, match=rf"^non-finite {name} at iteration 4$"):
             check(losses, grad_norms)
+
+
+# ---------------------------------------------------------------- benchmark/gpu_check.py, the CPU as the device
+
+# the compile check is left out here: compiling on the CPU takes a minute of the suite's budget
+FAST_CHECKS = ["--checks", "update", "rollout", "sps"]
+
+
+def run_gpu_check(tmp_path, *flags: str) -> tuple[int, dict, str]:
+    code = gpu_check.main(["--device", "cpu", "--quick", "--out", str(tmp_path), *flags])
+    return code, json.loads((tmp_path / "gpu_check.json").read_text()), (tmp_path / "gpu_check.md").read_text()
+
+
+def test_gpu_check_passes_the_cpu_against_itself(tmp_path):
+    code, summary, table = run_gpu_check(tmp_path / "a", "--scripts", "ppo_procgen.py", *FAST_CHECKS)
+    assert code == 0 and summary["passed"], summary
+    code, summary, table = run_gpu_check(tmp_path / "b", "--scripts", "vsop_continuous.py", *FAST_CHECKS, "cli")
+    assert code == 0 and summary["passed"], summary
+    results = {r["check"]: r for r in summary["results"]}
+    assert set(results) == {"update", "rollout", "sps", "cli"}
+    # the CPU against itself is one computation: no difference at all
+    assert results["update"]["measured"] == {
+        key: {"loss": 0.0, "gradients": 0.0, "parameters": 0.0} for key in ("tf32 off", "tf32 on")
+    }
+    assert results["rollout"]["measured"] == {"values": 0.0}
+    assert results["cli"]["detail"].startswith("eval: mean episodic_return=")
+    assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
+    assert "| `vsop_continuous.py` | update | ok |" in table and "4 of 4 checks passed" in table
+
+
+def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatch):
+    rollout = vsop.rollout_and_advantages
+
+    def leaving_logprobs_elsewhere(*args):
+        batch, next_obs = rollout(*args)
+        batch.logprobs = batch.logprobs.to("meta")
+        return batch, next_obs
+
+    monkeypatch.setattr(vsop, "rollout_and_advantages", leaving_logprobs_elsewhere)
+    code, summary, table = run_gpu_check(tmp_path, "--scripts", "vsop_continuous.py", "--checks", "rollout")
+    assert code == 1 and not summary["passed"]
+    assert summary["results"][0]["detail"] == "Batch.logprobs not on cpu"
+    assert "FAILED: Batch.logprobs not on cpu" in table
+
+
+def test_gpu_check_fails_on_a_device_that_computes_differently(tmp_path, monkeypatch):
+    def moved_and_perturbed(x, device):
+        x = x.to(device)
+        if isinstance(x, torch.nn.Module):
+            with torch.no_grad():
+                for p in x.parameters():
+                    p.mul_(1.001)
+        return x
+
+    monkeypatch.setattr(gpu_check, "to_device", moved_and_perturbed)
+    code, summary, _ = run_gpu_check(tmp_path, "--scripts", "vsop_continuous.py", "--checks", "update", "rollout")
+    assert code == 1
+    update, rollout = summary["results"]
+    assert not update["ok"] and "tf32 off: parameters" in update["detail"]
+    assert not rollout["ok"] and rollout["detail"].startswith("values of the same observations differ by")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_gpu_check_without_cuda_is_a_one_line_error(tmp_path, capsys):
+    assert gpu_check.main(["--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (
+        "error: --device cuda: CUDA is not available here (--device cpu checks the CPU against itself)\n"
+    )
+    assert not tmp_path.joinpath("gpu_check.json").exists()
