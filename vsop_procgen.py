@@ -1128,7 +1128,7 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
 def select_device(args: Args) -> torch.device:
     """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
     anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
-    graph capture at every step), taking memory on a GPU that the run does not use."""
+    graph capture at every step) in a run that does not use it."""
     if not args.cuda:
         os.environ["CUDA_VISIBLE_DEVICES"] = ""
         return torch.device("cpu")

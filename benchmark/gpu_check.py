@@ -19,7 +19,9 @@ For each script (its own functions, imported):
             --no-cuda; the ProcGen scripts have no --eval-only: the checkpoint is loaded on the CPU and its
             policy run on a batch of observations)
   sps       steps per second of rollouts and updates in this process on the device and on the CPU, one
-            after the other, uncompiled (compilation would take most of the time budget), one torch thread
+            after the other, uncompiled (compilation would take most of the time budget), one torch thread,
+            cuDNN deterministic as the scripts set it; for the ProcGen CNN also with cuDNN not deterministic,
+            which is what deterministic cuDNN costs
 
 Comparisons are relative differences: |a - b| / |b| for a loss, ||a - b|| / ||b|| over all gradients, and for
 the parameters ||a - b|| over the size of the update, ||b - initial||. The tolerances (TOLERANCES) are for
@@ -183,9 +185,21 @@ def draws_on_the_cpu(module):
             setattr(owner, name, value)
 
 
-def set_tf32(on: bool) -> None:
-    torch.backends.cuda.matmul.allow_tf32 = on
-    torch.backends.cudnn.allow_tf32 = on
+@contextlib.contextmanager
+def backend_flags(tf32: bool | None = None, deterministic: bool | None = None):
+    """Within, TF32 for matmuls and convolutions on or off, cuDNN deterministic or not (None: as it is); then
+    torch's settings as they were (by default: no TF32 for matmuls, TF32 for cuDNN's convolutions)."""
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32, torch.backends.cudnn.deterministic
+    if tf32 is not None:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = tf32
+    if deterministic is not None:
+        torch.backends.cudnn.deterministic = deterministic
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32, torch.backends.cudnn.deterministic = (
+            saved
+        )
 
 
 def batch_to(batch, device, move):
@@ -274,17 +288,15 @@ def check_update(script: Script, device: torch.device) -> dict:
     args = script.args(**compare_sizes(script))
     agent, batch = reference_state(script, args)
     initial = {name: p.detach().clone() for name, p in agent.named_parameters()}
-    set_tf32(False)
     reference = one_update(script, agent, batch, args, torch.device("cpu"), reference=True)
     measured, problems = {}, []
     for tf32 in (False, True):
-        set_tf32(tf32)
-        result = one_update(script, agent, batch, args, device)
+        with backend_flags(tf32=tf32):
+            result = one_update(script, agent, batch, args, device)
         key = "tf32 on" if tf32 else "tf32 off"
         measured[key] = differences(result, reference, initial)
         problems += [f"{key}: {p}" for p in within(measured[key], TOLERANCES[(script.network, tf32)])]
         problems += [f"{key}: {name} not on {device}" for name in result["off_device"][:3]]
-    set_tf32(False)
     return {"ok": not problems, "detail": "; ".join(problems), "measured": measured}
 
 
@@ -295,8 +307,11 @@ def check_rollout(script: Script, device: torch.device) -> dict:
     # the critic's values of the same observations, dropout off, before the rollout moves the normalised weights
     agent.eval(), device_agent.eval()
     obs = cpu_batch.obs.reshape(-1, *cpu_batch.obs.shape[2:])
-    with torch.no_grad():
-        values = relative(device_agent.get_value(to_device(obs.clone(), device)), agent.get_value(obs))
+    with torch.no_grad(), draws_on_the_cpu(script.module):  # RMPG's V(s) averages Q over sampled actions
+        torch.manual_seed(3)
+        on_device = device_agent.get_value(to_device(obs.clone(), device))
+        torch.manual_seed(3)
+        values = relative(on_device, agent.get_value(obs))
     torch.manual_seed(args.seed)
     envs, next_obs = script.envs(args)
     batch, _ = script.rollout(device_agent, envs, next_obs, args, device)
@@ -316,15 +331,15 @@ def check_compile(script: Script, device: torch.device) -> dict:
     args = script.args(**compare_sizes(script))
     agent, batch = reference_state(script, args)
     initial = {name: p.detach().clone() for name, p in agent.named_parameters()}
-    set_tf32(False)
-    eager = one_update(script, agent, batch, args, device, routed=False)
     compiled_args = dataclasses.replace(args, compile=True)
     loss_fn = script.module.compile_loss(compiled_args, device)
     if loss_fn is script.module.minibatch_loss:
         return {"ok": False, "detail": "torch.compile is not used on this machine (no C++ compiler)", "measured": {}}
     stderr = io.StringIO()
-    with contextlib.redirect_stderr(stderr):
-        compiled = one_update(script, agent, batch, compiled_args, device, loss_fn, routed=False)
+    with backend_flags(tf32=False):
+        eager = one_update(script, agent, batch, args, device, routed=False)
+        with contextlib.redirect_stderr(stderr):
+            compiled = one_update(script, agent, batch, compiled_args, device, loss_fn, routed=False)
     if "torch.compile failed" in stderr.getvalue():
         return {"ok": False, "detail": stderr.getvalue().strip().splitlines()[-1], "measured": {}}
     measured = differences(compiled, eager, initial)
@@ -387,9 +402,15 @@ def check_cli(script: Script, device: torch.device) -> dict:
     return {"ok": not problems, "detail": "; ".join(problems) or evaluation, "measured": {}}
 
 
-def sps(script: Script, device: torch.device, quick: bool) -> float:
+def sps(script: Script, device: torch.device, quick: bool, deterministic: bool = True) -> float:
     """Env steps per second of rollouts and updates on device, from the end of a first iteration to the end
-    of the first after 2048 steps (quick: one iteration)."""
+    of the first after 2048 steps (quick: one iteration); cuDNN deterministic, as --torch-deterministic makes
+    it, or not."""
+    with backend_flags(deterministic=deterministic):
+        return steps_per_second(script, device, quick)
+
+
+def steps_per_second(script: Script, device: torch.device, quick: bool) -> float:
     if script.procgen:
         sizes = dict(num_envs=2, num_steps=8, num_minibatches=2) if quick else dict(num_envs=16, num_steps=64)
     else:
@@ -418,6 +439,12 @@ def check_sps(script: Script, device: torch.device, quick: bool) -> dict:
     on_device, on_cpu = sps(script, device, quick), sps(script, torch.device("cpu"), quick)
     measured = {"device": round(on_device, 1), "cpu": round(on_cpu, 1), "ratio": round(on_device / on_cpu, 2)}
     detail = f"{measured['device']:.0f} SPS on {device}, {measured['cpu']:.0f} on the CPU"
+    if script.procgen:  # what deterministic cuDNN costs the CNN
+        free = sps(script, device, quick, deterministic=False)
+        measured.update(
+            {"device, cuDNN not deterministic": round(free, 1), "deterministic / not": round(on_device / free, 2)}
+        )
+        detail += f"; {free:.0f} SPS with cuDNN not deterministic"
     return {"ok": True, "detail": detail, "measured": measured}
 
 
