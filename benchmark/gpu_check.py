@@ -44,6 +44,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
@@ -55,7 +56,7 @@ import torch
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error
+from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error, refuse_overwrite
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = sorted(p.name for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
@@ -69,6 +70,9 @@ TOLERANCES = {
 }
 LOSSES = ("value_loss", "policy_loss", "entropy")  # of the returned statistics, those that are continuous
 PROCGEN_ACTIONS = 15
+# held by whatever draws from torch's global generator: the in-process checks, seeded, and the CLI checks'
+# threads, which build networks alongside them
+GLOBAL_RNG = threading.Lock()
 
 
 def to_device(x, device):
@@ -386,10 +390,10 @@ def check_cli(script: Script, device: torch.device) -> dict:
             problems.append(f"the checkpoint's CUDA RNG state is {type(saved_cuda).__name__} on {device}")
         if script.procgen:
             args = script.module.Args(**{**state["args"], "progress": False})
-            agent = script.module.Agent(PROCGEN_ACTIONS, args)
-            agent.load_state_dict(state["agent"])
-            agent.eval()
-            with torch.no_grad():
+            with GLOBAL_RNG, torch.no_grad():
+                agent = script.module.Agent(PROCGEN_ACTIONS, args)
+                agent.load_state_dict(state["agent"])
+                agent.eval()
                 logits = agent.act(torch.zeros(4, 3, 64, 64, dtype=torch.uint8))[1]
             evaluation = "policy run on the CPU"
             if not torch.isfinite(logits).all():
@@ -496,6 +500,7 @@ def parse(argv):
     p.add_argument("--checks", nargs="+", default=list(CHECKS), choices=CHECKS, help="which checks to run")
     p.add_argument("--quick", action="store_true", help="tiny sizes for the speeds (for tests)")
     p.add_argument("--out", default="gpu_check", help="folder of gpu_check.json and gpu_check.md")
+    p.add_argument("--overwrite", action="store_true", help="replace the summaries of an earlier check in --out")
     return p.parse_args(argv)
 
 
@@ -513,6 +518,9 @@ def main(argv: list[str] | None = None) -> int:
         raise UsageError("--device cuda: CUDA is not available here (--device cpu checks the CPU against itself)")
     if device.type not in ("cuda", "cpu"):
         raise UsageError(f"--device {args.device}: the scripts run on cuda or cpu")
+    out = Path(args.out)
+    if not args.overwrite:
+        refuse_overwrite([out / "gpu_check.json", out / "gpu_check.md"])
     torch.set_num_threads(1)
     start = time.perf_counter()
     scripts = [Script(name, import_script(name)) for name in args.scripts]
@@ -528,7 +536,9 @@ def main(argv: list[str] | None = None) -> int:
         for script in scripts:
             for check, fn in (("update", check_update), ("rollout", check_rollout), ("compile", check_compile)):
                 if check in args.checks:
-                    record(script, check, guarded(fn, script, device))
+                    with GLOBAL_RNG:
+                        result = guarded(fn, script, device)
+                    record(script, check, result)
         for script in scripts:
             if script.name in cli:
                 record(script, "cli", cli[script.name].result())
@@ -536,7 +546,6 @@ def main(argv: list[str] | None = None) -> int:
         if "sps" in args.checks:
             record(script, "sps", guarded(check_sps, script, device, args.quick))
     seconds = time.perf_counter() - start
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tolerances = {f"{network}, tf32 {'on' if tf32 else 'off'}": t for (network, tf32), t in TOLERANCES.items()}
     summary = {"device": args.device, "description": describe(args.device), "seconds": round(seconds, 1)}

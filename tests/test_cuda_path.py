@@ -336,7 +336,7 @@ def test_gpu_check_passes_the_cpu_against_itself(tmp_path):
     assert "| `vsop_continuous.py` | update | ok |" in table and "4 of 4 checks passed" in table
 
 
-def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatch):
+def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatch, capsys):
     rollout = vsop.rollout_and_advantages
 
     def leaving_logprobs_elsewhere(*args):
@@ -349,6 +349,9 @@ def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatc
     assert code == 1 and not summary["passed"]
     assert summary["results"][0]["detail"] == "Batch.logprobs not on cpu"
     assert "FAILED: Batch.logprobs not on cpu" in table
+    # a second check into the same folder keeps the first one's summaries
+    assert gpu_check.main(["--device", "cpu", "--out", str(tmp_path), "--checks", "rollout"]) == 2
+    assert capsys.readouterr().err.startswith(f"error: would overwrite {tmp_path / 'gpu_check.json'}")
 
 
 def test_gpu_check_fails_on_a_device_that_computes_differently(tmp_path, monkeypatch):
