@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import importlib.util
 import io
 import json
 import math
@@ -86,8 +87,6 @@ def to_reference(x, device):
 
 
 def import_script(name: str):
-    import importlib.util
-
     stem = Path(name).stem
     if stem in sys.modules:
         return sys.modules[stem]
@@ -142,9 +141,6 @@ class Script:
         if self.procgen:
             return self.module.rollout_and_advantages(agent, envs, None, args, device, lambda *e: None), None
         return self.module.rollout_and_advantages(agent, envs, next_obs, args, device, lambda *e: None)
-
-    def close(self, envs):
-        envs.close()
 
 
 def compare_sizes(script: Script) -> dict:
@@ -284,7 +280,7 @@ def reference_state(script: Script, args):
     envs, next_obs = script.envs(args)
     agent = script.agent(args, envs)
     batch, _ = script.rollout(agent, envs, next_obs, args, torch.device("cpu"))
-    script.close(envs)
+    envs.close()
     return agent, batch
 
 
@@ -319,7 +315,7 @@ def check_rollout(script: Script, device: torch.device) -> dict:
     torch.manual_seed(args.seed)
     envs, next_obs = script.envs(args)
     batch, _ = script.rollout(device_agent, envs, next_obs, args, device)
-    script.close(envs)
+    envs.close()
     problems = [f"Batch.{name} not on {device}" for name in off_device(vars(batch), device)]
     if not (np.isfinite(batch.values).all() and np.isfinite(batch.advantages).all()):
         problems.append("non-finite values or advantages")
@@ -435,7 +431,7 @@ def steps_per_second(script: Script, device: torch.device, quick: bool) -> float
             steps, start = 0, time.perf_counter()
         else:
             steps += args.num_envs * args.num_steps
-    script.close(envs)
+    envs.close()
     return steps / (time.perf_counter() - start)
 
 
