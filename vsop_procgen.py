@@ -544,7 +544,9 @@ def minibatch_loss(
 
 
 def compile_loss(args: Args, device: torch.device):
-    """minibatch_loss, compiled by torch.compile unless --no-compile (or no C++ compiler for the CPU)."""
+    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
     if not args.compile:
         return minibatch_loss
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
@@ -560,13 +562,41 @@ def compile_loss(args: Args, device: torch.device):
     # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
-    return torch.compile(minibatch_loss, dynamic=False)
+    compiled = torch.compile(minibatch_loss, dynamic=False)
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        try:
+            return compiled(*inputs)
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            print(
+                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
+            compiled = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
+
+
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
 def update(
     agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
 ) -> dict[str, torch.Tensor]:
-    """update_epochs passes of minibatch SGD over the flattened batch; stops on a non-finite loss or gradient.
+    """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
     loss_fn is minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
     """
@@ -580,6 +610,7 @@ def update(
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
     params = list(agent.parameters())
+    losses, grad_norms = [], []  # of every minibatch, for check_finite
     for _ in range(args.update_epochs):
         # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
         perm = torch.randperm(batch_size, device=device)
@@ -595,10 +626,10 @@ def update(
                 p.grad = None
             loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
-            if not torch.isfinite(loss + grad_norm):  # one check for both
-                name = "loss" if not torch.isfinite(loss) else "gradient norm"
-                raise Diverged(f"non-finite {name} at iteration {iteration}")
+            losses.append(loss.detach())
+            grad_norms.append(grad_norm)
             optimizer.step()
+    check_finite(losses, grad_norms, iteration)
     with torch.no_grad():
         logratio = logprob - mb_old_logprobs
         approx_kl = ((logratio.exp() - 1) - logratio).mean()
@@ -1038,7 +1069,8 @@ def save_checkpoint(
             "python": random.getstate(),
             "numpy": np.random.get_state(),
             "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
         },
         "global_step": global_step,
         "iteration": iteration,
@@ -1057,8 +1089,28 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
         random.setstate(state["rng"]["python"])
         np.random.set_state(state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
-        if torch.cuda.is_available() and state["rng"]["cuda"]:
-            torch.cuda.set_rng_state_all(state["rng"]["cuda"])
+        if torch.cuda.is_initialized():  # the run uses a GPU
+            restore_cuda_rng(state["rng"])
+
+
+def restore_cuda_rng(rng: dict) -> None:
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
+    else:
+        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
+
+
+def seed_from_state(cpu_state: torch.Tensor) -> int:
+    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
+    CPU generator is left as it is."""
+    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -1082,9 +1134,15 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
 
 
 def select_device(args: Args) -> torch.device:
-    if args.cuda and torch.cuda.is_available():
+    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
+    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
+    graph capture at every step) in a run that does not use it."""
+    if not args.cuda:
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        return torch.device("cpu")
+    if torch.cuda.is_available():
         return torch.device("cuda")
-    if args.cuda and "--cuda" in sys.argv:
+    if "--cuda" in sys.argv:
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     return torch.device("cpu")
 

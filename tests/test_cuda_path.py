@@ -1,0 +1,380 @@
+"""The CUDA path, tested on the CPU: CUDA's RNG in checkpoints, CUDA's initialisation in a --no-cuda run,
+torch.compile without its toolchain, the update's finiteness check, and benchmark/gpu_check.py with the CPU as
+its device (where it must pass) and with a fault planted (where it must fail).
+
+A machine with GPUs is simulated where the code asks about them: torch's own functions are replaced by ones
+that answer as such a machine would and record what is done to its generator, and CUDA's initialisation is
+recorded and fails.
+"""
+
+import dataclasses
+import json
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+
+from benchmark import gpu_check
+from tests.harness import ROOT, load_script, run_dirs
+
+SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
+# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+MODULES = {name: load_script(name) for name in SCRIPTS}
+vsop = MODULES["vsop_continuous"]
+ONE_PER_FAMILY = [vsop, MODULES["vsop_procgen"]]
+torch.set_num_threads(1)
+
+
+def cuda_state(fill: int) -> torch.Tensor:
+    """A stand-in for a CUDA generator's state (a ByteTensor of its seed and offset)."""
+    return torch.full((16,), fill, dtype=torch.uint8)
+
+
+@pytest.fixture
+def two_visible_gpus(monkeypatch):
+    """A machine with two GPUs, visible unless CUDA_VISIBLE_DEVICES is empty; returns the list of CUDA
+    initialisations, each of which fails."""
+    inits = []
+
+    def cuda_init():
+        inits.append(True)
+        raise RuntimeError("CUDA was initialised")
+
+    def device_count() -> int:
+        return 0 if os.environ.get("CUDA_VISIBLE_DEVICES") == "" else 2
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
+    monkeypatch.setattr(torch._C, "_cuda_init", cuda_init)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: device_count() > 0)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "device_count", device_count)
+    return inits
+
+
+@pytest.fixture
+def running_on_one_gpu(monkeypatch):
+    """A process training on the only GPU of its machine; returns the calls made to that GPU's generator."""
+    calls = []
+
+    def set_rng_state(state, device="cuda"):
+        if torch.device(device).index not in (None, 0):
+            raise RuntimeError("CUDA error: invalid device ordinal")
+        calls.append(("set_rng_state", state))
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "device_count", lambda: 1)
+        monkeypatch.setattr(module, "set_rng_state", set_rng_state)
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state(7))
+    monkeypatch.setattr(torch.cuda, "manual_seed", lambda seed: calls.append(("manual_seed", seed)))
+    return calls
+
+
+def main_in(module, argv: list[str], folder) -> int:
+    """module.main(module.parse_args(argv)) with folder as the working directory; main's signal handlers are
+    put back afterwards."""
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        return module.main(module.parse_args(argv))
+    finally:
+        os.chdir(cwd)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
+SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2", "--update-epochs", "1"]
+SMOKE += ["--checkpoint-every", "256", "--no-compile", "--no-cuda", "--no-progress"]
+
+
+def test_a_no_cuda_run_never_initialises_cuda_and_resumes_a_checkpoint_of_two_gpus(tmp_path, two_visible_gpus):
+    assert main_in(vsop, [*SMOKE, "--total-timesteps", "512"], tmp_path) == 0
+    assert two_visible_gpus == []  # two iterations, two checkpoints, and CUDA was never initialised
+    assert os.environ["CUDA_VISIBLE_DEVICES"] == ""  # hidden from the env workers too
+    (run_dir,) = run_dirs(tmp_path)
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["rng"]["cuda"] is None
+
+    # a checkpoint as earlier versions wrote it on a machine with two GPUs: the state of each
+    state["rng"]["cuda"] = [cuda_state(1), cuda_state(2)]
+    torch.save(state, run_dir / "checkpoint.pt")
+    assert main_in(vsop, ["--resume", str(run_dir), "--total-timesteps", "768", "--no-progress"], tmp_path) == 0
+    assert two_visible_gpus == []
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["global_step"] == 768
+
+
+def restore_into_a_new_agent(state: dict) -> None:
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
+    agent = vsop.Agent(11, 3, args)
+    envs = vsop.make_envs(args, 1)
+    try:
+        vsop.restore_checkpoint(state, agent, vsop.make_optimizer(agent, args), envs)
+    finally:
+        envs.close()
+
+
+def checkpoint_with_cuda_state(cuda) -> dict:
+    """A checkpoint of vsop_continuous.py written by save_checkpoint, with the CUDA state replaced by `cuda`."""
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
+    agent = vsop.Agent(11, 3, args)
+    state = {
+        "agent": agent.state_dict(),
+        "optimizer": vsop.make_optimizer(agent, args).state_dict(),
+        "env_statistics": {},
+        "rng": {"python": vsop.random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
+    }
+    state["rng"]["cuda"] = cuda
+    return state
+
+
+def test_a_checkpoint_of_two_gpus_resumes_on_one_with_the_state_of_the_first(running_on_one_gpu):
+    restore_into_a_new_agent(checkpoint_with_cuda_state([cuda_state(1), cuda_state(2)]))
+    ((call, saved),) = running_on_one_gpu  # one call, for the current device: no second device to fail on
+    assert call == "set_rng_state" and torch.equal(saved, cuda_state(1))
+
+
+def test_a_run_on_cuda_saves_and_restores_the_state_of_its_gpu(tmp_path, running_on_one_gpu):
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
+    agent = vsop.Agent(11, 3, args)
+    envs = vsop.make_envs(args, 1)
+    path = tmp_path / "checkpoint.pt"
+    vsop.save_checkpoint(path, agent, vsop.make_optimizer(agent, args), vsop.env_statistics(envs, args), args, 0, 0)
+    envs.close()
+    state = torch.load(path, weights_only=False)
+    assert torch.equal(state["rng"]["cuda"], cuda_state(7))
+    restore_into_a_new_agent(state)
+    ((call, saved),) = running_on_one_gpu
+    assert call == "set_rng_state" and torch.equal(saved, cuda_state(7))
+
+
+@pytest.mark.parametrize("saved", [None, []], ids=["none", "earlier versions' empty list"])
+def test_a_cpu_checkpoint_resumed_on_cuda_seeds_cuda_from_its_cpu_state(running_on_one_gpu, saved):
+    generator = torch.Generator().manual_seed(5)  # torch.manual_seed would seed the simulated GPU too
+    torch.rand(3, generator=generator)
+    torch.set_rng_state(generator.get_state())
+    state = checkpoint_with_cuda_state(saved)
+    restore_into_a_new_agent(state)
+    assert running_on_one_gpu == [("manual_seed", vsop.seed_from_state(state["rng"]["torch"]))]
+    assert torch.equal(torch.get_rng_state(), state["rng"]["torch"])  # the CPU stream goes on as saved
+
+
+@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
+def test_the_seed_comes_from_the_cpu_state_and_leaves_the_cpu_stream_alone(module):
+    torch.manual_seed(1)  # the seed of a run: its first iteration's CUDA stream comes from this seed
+    first = torch.get_rng_state()
+    torch.rand(100)  # an iteration later
+    later = torch.get_rng_state()
+    seeds = module.seed_from_state(first), module.seed_from_state(later), module.seed_from_state(later.clone())
+    assert seeds[1] == seeds[2] and len({seeds[0], seeds[1], 1}) == 3
+    assert all(0 <= seed < 2**63 for seed in seeds)
+    assert torch.equal(torch.get_rng_state(), later)
+
+
+@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
+def test_restore_cuda_rng_of_each_family(module, running_on_one_gpu):
+    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
+    module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
+    module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
+    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
+        ("set_rng_state", 3),
+        ("set_rng_state", 5),
+        ("manual_seed", module.seed_from_state(torch.get_rng_state())),
+    ]
+
+
+# ---------------------------------------------------------------- torch.compile without its toolchain
+
+
+def vsop_minibatch(args):
+    torch.manual_seed(0)
+    agent = vsop.Agent(11, 3, args)
+    obs, actions, advantages, returns = torch.randn(16, 11), torch.randn(16, 3), torch.randn(16), torch.randn(16)
+    return agent, obs, actions, advantages, returns
+
+
+def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompiled(monkeypatch, capsys):
+    """As on a CUDA machine without Triton's C compiler or Python.h: the up-front check passes, and inductor
+    fails to build the first compiled call (here: the C++ compiler it is given does not work)."""
+    import torch._inductor.config
+
+    monkeypatch.setattr(torch._inductor.config.cpp, "cxx", (None, "false"))
+    monkeypatch.setattr(torch._inductor.config, "fx_graph_cache", False)
+    torch._dynamo.reset()  # nothing compiled before in this process is reused
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
+    loss_fn = vsop.compile_loss(args, torch.device("cpu"))
+    assert loss_fn is not vsop.minibatch_loss and capsys.readouterr().err == ""
+
+    agent, *minibatch = vsop_minibatch(args)
+    first = loss_fn(agent, *minibatch, args)
+    (warning,) = capsys.readouterr().err.splitlines()
+    assert warning.startswith("warning: torch.compile failed (") and "InvalidCxxCompiler" in warning
+    assert warning.endswith(
+        "running uncompiled (it needs a C compiler and Python's headers on CUDA, "
+        "a C++ compiler on the CPU; or pass --no-compile)"
+    )
+    eager_agent, *eager_minibatch = vsop_minibatch(args)
+    eager = vsop.minibatch_loss(eager_agent, *eager_minibatch, args)
+    assert all(torch.equal(a, b) for a, b in zip(first, eager))  # the same call, uncompiled
+    first[0].backward()
+    loss_fn(agent, *minibatch, args)
+    assert capsys.readouterr().err == ""  # warned once; no second attempt
+    torch._dynamo.reset()
+
+
+# ---------------------------------------------------------------- the update's finiteness check
+
+
+def tiny_setup(module, num_minibatches: int):
+    """An agent, its optimiser, arguments of 2 epochs over num_minibatches, and a made-up batch of 16 steps."""
+    steps, procgen = 16, module.SCRIPT.endswith("_procgen")
+    args = module.Args(progress=False, cuda=False, num_steps=steps, num_envs=1, update_epochs=2, compile=False)
+    args = dataclasses.replace(args, num_minibatches=num_minibatches, **({} if procgen else {"env_id": "Pendulum-v1"}))
+    torch.manual_seed(0)
+    agent = module.Agent(15, args) if procgen else module.Agent(3, 1, args)
+    common = dict(logprobs=torch.full((steps, 1), -1.0), rewards=None, dones=None, next_obs=None)
+    common.update(values=np.zeros((steps, 1)), advantages=np.linspace(-1, 1, steps).reshape(steps, 1))
+    if procgen:
+        obs = torch.randint(0, 256, (steps, 1, 3, 64, 64), dtype=torch.uint8)
+        batch = module.Batch(obs=obs, actions=torch.randint(0, 15, (steps, 1)), **common)
+    else:
+        batch = module.Batch(
+            obs=torch.randn(steps, 1, 3), actions=torch.randn(steps, 1, 1), terminated=None, final_obs=[], **common
+        )
+    return agent, module.make_optimizer(agent, args), args, batch
+
+
+@pytest.fixture
+def host_reads(monkeypatch):
+    """The names of the calls that read a tensor's value on the host (each one a synchronisation on a GPU)."""
+    reads = []
+
+    def counting(name):
+        original = getattr(torch.Tensor, name)
+
+        def read(self, *a):
+            reads.append(name)
+            return original(self, *a)
+
+        return read
+
+    for name in ("__bool__", "item", "__int__", "__float__", "tolist"):
+        monkeypatch.setattr(torch.Tensor, name, counting(name))
+    return reads
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_an_update_reads_one_value_on_the_host_however_many_minibatches(name, host_reads):
+    module = MODULES[name]
+    for num_minibatches in (2, 8):
+        agent, optimizer, args, batch = tiny_setup(module, num_minibatches)
+        host_reads.clear()
+        module.update(agent, optimizer, batch, args, 1)
+        assert host_reads == ["__bool__"], num_minibatches  # the one check of check_finite
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_an_update_with_a_non_finite_loss_raises_diverged(name):
+    module = MODULES[name]
+    agent, optimizer, args, batch = tiny_setup(module, 4)
+    calls = []
+
+    def loss_nan_at_the_third_call(*inputs):
+        outputs = module.minibatch_loss(*inputs)
+        calls.append(True)
+        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
+
+    with pytest.raises(module.Diverged, match=r"^non-finite loss at iteration 7$"):
+        module.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
+    assert len(calls) == (16 if name == "rmpg_continuous" else 8)  # every minibatch ran: one check, at the end
+
+
+@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
+def test_check_finite_names_the_first_non_finite_minibatch(module):
+    def check(losses, grad_norms):
+        module.check_finite([torch.tensor(x) for x in losses], [torch.tensor(x) for x in grad_norms], 4)
+
+    check([1.0, -2.0, 3e38], [0.5, 1e30, 0.0])  # large but finite
+    for losses, grad_norms, name in [
+        ([1.0, math.nan, math.nan], [1.0, 2.0, math.nan], "loss"),
+        ([1.0, 2.0, math.nan], [1.0, math.inf, math.nan], "gradient norm"),  # the loss of minibatch 2 came later
+        ([-math.inf], [math.nan], "loss"),
+    ]:
+        with pytest.raises(module.Diverged, match=rf"^non-finite {name} at iteration 4$"):
+            check(losses, grad_norms)
+
+
+# ---------------------------------------------------------------- benchmark/gpu_check.py, the CPU as the device
+
+# the compile check is left out here: compiling on the CPU takes a minute of the suite's budget
+FAST_CHECKS = ["--checks", "update", "rollout", "sps"]
+
+
+def run_gpu_check(tmp_path, *flags: str) -> tuple[int, dict, str]:
+    code = gpu_check.main(["--device", "cpu", "--quick", "--out", str(tmp_path), *flags])
+    return code, json.loads((tmp_path / "gpu_check.json").read_text()), (tmp_path / "gpu_check.md").read_text()
+
+
+def test_gpu_check_passes_the_cpu_against_itself(tmp_path):
+    code, summary, table = run_gpu_check(tmp_path / "a", "--scripts", "ppo_procgen.py", *FAST_CHECKS)
+    assert code == 0 and summary["passed"], summary
+    code, summary, table = run_gpu_check(tmp_path / "b", "--scripts", "vsop_continuous.py", *FAST_CHECKS, "cli")
+    assert code == 0 and summary["passed"], summary
+    results = {r["check"]: r for r in summary["results"]}
+    assert set(results) == {"update", "rollout", "sps", "cli"}
+    # the CPU against itself is one computation: no difference at all
+    assert results["update"]["measured"] == {
+        key: {"loss": 0.0, "gradients": 0.0, "parameters": 0.0} for key in ("tf32 off", "tf32 on")
+    }
+    assert results["rollout"]["measured"] == {"values": 0.0}
+    assert results["cli"]["detail"].startswith("eval: mean episodic_return=")
+    assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
+    assert "| `vsop_continuous.py` | update | ok |" in table and "4 of 4 checks passed" in table
+
+
+def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatch, capsys):
+    rollout = vsop.rollout_and_advantages
+
+    def leaving_logprobs_elsewhere(*args):
+        batch, next_obs = rollout(*args)
+        batch.logprobs = batch.logprobs.to("meta")
+        return batch, next_obs
+
+    monkeypatch.setattr(vsop, "rollout_and_advantages", leaving_logprobs_elsewhere)
+    code, summary, table = run_gpu_check(tmp_path, "--scripts", "vsop_continuous.py", "--checks", "rollout")
+    assert code == 1 and not summary["passed"]
+    assert summary["results"][0]["detail"] == "Batch.logprobs not on cpu"
+    assert "FAILED: Batch.logprobs not on cpu" in table
+    # a second check into the same folder keeps the first one's summaries
+    assert gpu_check.main(["--device", "cpu", "--out", str(tmp_path), "--checks", "rollout"]) == 2
+    assert capsys.readouterr().err.startswith(f"error: would overwrite {tmp_path / 'gpu_check.json'}")
+
+
+def test_gpu_check_fails_on_a_device_that_computes_differently(tmp_path, monkeypatch):
+    def moved_and_perturbed(x, device):
+        x = x.to(device)
+        if isinstance(x, torch.nn.Module):
+            with torch.no_grad():
+                for p in x.parameters():
+                    p.mul_(1.001)
+        return x
+
+    monkeypatch.setattr(gpu_check, "to_device", moved_and_perturbed)
+    code, summary, _ = run_gpu_check(tmp_path, "--scripts", "vsop_continuous.py", "--checks", "update", "rollout")
+    assert code == 1
+    update, rollout = summary["results"]
+    assert not update["ok"] and "tf32 off: parameters" in update["detail"]
+    assert not rollout["ok"] and rollout["detail"].startswith("values of the same observations differ by")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_gpu_check_without_cuda_is_a_one_line_error(tmp_path, capsys):
+    assert gpu_check.main(["--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == (
+        "error: --device cuda: CUDA is not available here (--device cpu checks the CPU against itself)\n"
+    )
+    assert not tmp_path.joinpath("gpu_check.json").exists()
