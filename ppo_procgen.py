@@ -855,9 +855,12 @@ def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = Fals
             start_level=args.start_level if num_levels else 0,
         )
     except ImportError as e:
-        if "libQt5" in str(e):
+        # EnvPool 1.2.5 says "EnvPool Procgen requires the system Qt 5 runtime ..." and names the dev packages;
+        # the loader's own error, its cause, names the library that is missing
+        if "Qt 5" in str(e) or "libQt5" in str(e):
             raise UsageError(
-                f"EnvPool's ProcGen needs the Qt 5 runtime ({e}); on Debian or Ubuntu: apt-get install libqt5gui5"
+                f"EnvPool's ProcGen needs the Qt 5 runtime ({e.__cause__ or e}); on Debian or Ubuntu: "
+                "apt-get install libqt5gui5 (Fedora: dnf install qt5-qtbase)"
             ) from None
         raise UsageError(f"cannot make environment {task_id!r}: {type(e).__name__}: {e}") from None
     return EnvPoolVector(env, args.num_envs, args.gamma, scale_rewards)

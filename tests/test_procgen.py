@@ -271,15 +271,31 @@ def test_reward_scaling_by_the_running_std_of_the_discounted_return():
     assert np.isclose(r.mean, batch.mean(), rtol=1e-3) and np.isclose(r.var, batch.var(), rtol=1e-3)
 
 
+# what EnvPool 1.2.5 raises when its ProcGen extension cannot load the Qt 5 libraries
+ENVPOOL_QT_ERROR = (
+    "EnvPool Procgen requires the system Qt 5 runtime on Linux. Install the Qt5 Core/Gui shared libraries, "
+    "for example via `apt install qtbase5-dev` or `dnf install qt5-qtbase`."
+)
+
+
 def test_missing_qt_runtime_is_a_one_line_error_naming_the_package(monkeypatch):
-    import envpool
+    """EnvPool's own failure path: its ProcGen module keeps the loader's ImportError and raises its message when
+    the env classes are asked for, as on a machine without libqt5gui5."""
+    import envpool.procgen
 
-    def fail(*args, **kwargs):
-        raise ImportError("libQt5Gui.so.5: cannot open shared object file: No such file or directory")
-
-    monkeypatch.setattr(envpool, "make_gymnasium", fail)
-    with pytest.raises(vsop.UsageError, match="needs the Qt 5 runtime.*apt-get install libqt5gui5"):
+    loader_error = ImportError("libQt5Gui.so.5: cannot open shared object file: No such file or directory")
+    monkeypatch.setattr(envpool.procgen, "_PROCGEN_IMPORT_ERROR", loader_error)
+    for name in ("ProcgenEnvSpec", "ProcgenDMEnvPool", "ProcgenGymnasiumEnvPool"):
+        monkeypatch.delattr(envpool.procgen, name)
+    with pytest.raises(ImportError) as raised:
+        envpool.make_gymnasium("CoinrunEasy-v0", num_envs=1)
+    assert str(raised.value) == ENVPOOL_QT_ERROR  # the text the script has to recognise
+    with pytest.raises(vsop.UsageError) as error:
         vsop.make_envs(make_args(vsop), 200, 0)
+    assert str(error.value) == (
+        "EnvPool's ProcGen needs the Qt 5 runtime (libQt5Gui.so.5: cannot open shared object file: No such file "
+        "or directory); on Debian or Ubuntu: apt-get install libqt5gui5 (Fedora: dnf install qt5-qtbase)"
+    )
 
 
 # ---------------------------------------------------------------- runs on EnvPool
