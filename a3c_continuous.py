@@ -750,7 +750,7 @@ def main(args: Args) -> int:
             "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
         )
     checkpoint_path = run_dir / "checkpoint.pt"
-    stop = StopRequest()
+    stop = StopRequest(checkpoint_path)
     progress = Progress(args, num_iterations, global_step)
     if args.num_workers > 1:
         return train_asynchronously(
@@ -1184,8 +1184,8 @@ class StopRequest:
     (a launcher such as `uv run` forwards the signal that the process group already received).
     """
 
-    def __init__(self):
-        self.requested_at = None
+    def __init__(self, checkpoint_path: Path):
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
@@ -1202,7 +1202,9 @@ class StopRequest:
                 flush=True,
             )
         elif time.monotonic() - self.requested_at > 1.0:
-            raise KeyboardInterrupt
+            if self.checkpoint_path.exists():
+                raise KeyboardInterrupt(f"the last checkpoint written, {self.checkpoint_path}, is kept")
+            raise KeyboardInterrupt("no checkpoint had been written yet: there is nothing to resume")
 
 
 class Progress:
@@ -1276,8 +1278,14 @@ def reached(every: int, global_step: int, steps: int) -> bool:
 def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
     """One line before training: what runs, where its logs go, and how."""
     config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
+    batch_size = args.num_envs * args.num_steps
+    iterations = args.total_timesteps // batch_size
+    steps = f"{iterations * batch_size:,} steps"
+    if iterations * batch_size != args.total_timesteps:
+        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
     print(
-        f"{SCRIPT}.py: {args.env_id} for {args.total_timesteps:,} steps | exp_name {args.exp_name} | "
+        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
         f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
         f"compile {'on' if compiled else 'off'}",
         flush=True,
@@ -1381,6 +1389,6 @@ if __name__ == "__main__":
     except Diverged as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(3)
-    except KeyboardInterrupt:
-        print(f"{SCRIPT}.py: interrupted; the last checkpoint written is kept", file=sys.stderr)
+    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+        print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

@@ -147,7 +147,11 @@ def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
     template, a3c = ROOT / "vsop_continuous.py", ROOT / "a3c_continuous.py"
     assert differences([template, a3c]) == []
     changed = tmp_path / "a3c_continuous.py"
-    changed.write_text(a3c.read_text().replace("    stop = StopRequest()\n", "    stop = StopRequest()  # !\n", 1))
+    changed.write_text(
+        a3c.read_text().replace(
+            "    stop = StopRequest(checkpoint_path)\n", "    stop = StopRequest(checkpoint_path)  # !\n", 1
+        )
+    )
     assert differences([template, changed]) == [
         "main of a3c_continuous.py changes lines of the shared main, not only adds some"
     ]
