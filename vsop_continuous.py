@@ -579,11 +579,15 @@ def main(args: Args) -> int:
             restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
         except (RuntimeError, ValueError):
             envs.close()
-            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments "
+                f"({network_mismatch(args, checkpoint['args'])})"
+            ) from None
         global_step = checkpoint["global_step"]
         if args.eval_only:
             envs.close()
-            run_evaluation(agent, args, run_name, run_dir, checkpoint["env_statistics"], device, global_step)
+            policy = Policy(agent, args, checkpoint["env_statistics"], device)
+            run_evaluation(policy, args, run_name, run_dir, global_step)
             return 0
         start_iteration = checkpoint["iteration"] + 1
         if start_iteration > num_iterations:
@@ -591,6 +595,8 @@ def main(args: Args) -> int:
             print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
             return 0
     print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
+    if video_dir is not None:
+        print(f"recording episodes of training env 0 to {video_dir}/")
     lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
 
     if args.track:
@@ -774,6 +780,18 @@ def parse_args(argv: list[str] | None = None) -> Args:
         defaults = dataclasses.replace(defaults, eval_episodes=10)
     if defaults != Args():
         args = tyro.cli(Args, args=argv, default=defaults)
+    if args.resume is not None and not args.eval_only:
+        dropped = [
+            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
+            for k, v in saved.items()
+            if k in ("eval_episodes", "capture_video") and v and v != getattr(args, k)
+        ]
+        if dropped:
+            print(
+                f"note: the run was started with {' '.join(dropped)}, which --resume does not carry over "
+                "(a setting of each invocation); give it again to keep it",
+                file=sys.stderr,
+            )
     return args
 
 
@@ -816,7 +834,8 @@ def validate_args(args: Args) -> None:
     validate_algorithm_args(args)
     env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
     if ":" not in args.env_id and env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, gym.registry.keys(), n=3)
+        # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
+        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if trainable(c)][:3]
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
 
@@ -862,13 +881,7 @@ def make_envs(
     args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False
 ) -> gym.vector.VectorEnv:
     """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
-    quiet_library_notices()
-    try:
-        probe = gym.make(args.env_id)
-    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
-        raise UsageError(f"cannot make environment {args.env_id!r}: {type(e).__name__}: {e}") from None
-    spaces = probe.observation_space, probe.action_space
-    probe.close()
+    spaces = env_spaces(args.env_id)
     if not isinstance(spaces[1], gym.spaces.Box):
         raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box")
     leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
@@ -880,6 +893,42 @@ def make_envs(
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
     return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
+
+
+def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
+    """The observation and action spaces of env_id, read from an env made for it and closed."""
+    quiet_library_notices()
+    try:
+        probe = gym.make(env_id)
+    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
+        raise UsageError(f"cannot make environment {env_id!r}: {type(e).__name__}: {e}") from None
+    spaces = probe.observation_space, probe.action_space
+    probe.close()
+    return spaces
+
+
+def trainable(env_id: str) -> bool:
+    """Whether env_id can be made here and has the Box action space of these scripts."""
+    try:
+        return isinstance(env_spaces(env_id)[1], gym.spaces.Box)
+    except UsageError:
+        return False
+
+
+def network_mismatch(args: Args, saved: dict) -> str:
+    """What differs between a run's saved arguments and these, for the error of a network that does not load."""
+    if saved["env_id"] != args.env_id:
+        sizes = {}
+        for env_id in (saved["env_id"], args.env_id):
+            obs_space, action_space = env_spaces(env_id)
+            sizes[env_id] = f"observations {gym.spaces.flatdim(obs_space)}, actions {gym.spaces.flatdim(action_space)}"
+        return f"the run's {saved['env_id']} has {sizes[saved['env_id']]}; {args.env_id} has {sizes[args.env_id]}"
+    changed = [
+        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
+        for k, v in saved.items()
+        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
+    ]
+    return "changed: " + ", ".join(changed)
 
 
 def quiet_library_notices() -> None:
@@ -1181,26 +1230,57 @@ def explained_variance(batch: Batch) -> float:
 # ---------------------------------------------------------------- evaluation
 
 
-def evaluate(
-    agent: Agent, args: Args, run_name: str, env_stats: dict, device: torch.device, global_step: int
-) -> list[float]:
-    """Returns of eval_episodes deterministic episodes: the Gaussian mean of the network in eval mode (no
-    dropout), the observation statistics of training, frozen."""
+class Policy:
+    """A trained policy, for use in Python: numpy observations in (one, or a batch), numpy actions out.
+
+    Acts as the evaluation does: observations normalised with the run's statistics, frozen, and the network
+    in eval mode (no dropout); deterministic=True takes the Gaussian mean, False samples around it. Actions are
+    clipped to the env's action box. load_policy reads one from a run.
+    """
+
+    def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
+        self.agent, self.device = agent.eval(), device
+        self.obs_rms = env_stats["obs_rms"][0] if args.norm_obs else None  # env 0's, as every evaluation env
+        self.action_space = env_spaces(args.env_id)[1]
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        batch = obs.reshape(-1, obs.shape[-1])
+        if self.obs_rms is not None:  # what make_env's NormalizeObservation and clipping compute
+            batch = np.float32((batch - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)).clip(-10, 10)
+        with torch.inference_mode():
+            x = torch.as_tensor(batch, dtype=torch.float32, device=self.device)
+            action = self.agent.actor_mean(x) if deterministic else self.agent.act(x)[0]
+        action = np.clip(action.cpu().numpy(), self.action_space.low, self.action_space.high)
+        return action.reshape(obs.shape[:-1] + action.shape[-1:])
+
+
+def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
+    refused with the error of the command line, as a UsageError)."""
+    _, state = load_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(Args)}
+    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
+    obs_space, action_space = env_spaces(args.env_id)
+    agent = Agent(gym.spaces.flatdim(obs_space), gym.spaces.flatdim(action_space), args).to(device)
+    agent.load_state_dict(state["agent"])
+    return Policy(agent, args, state["env_statistics"], torch.device(device))
+
+
+def evaluate(policy: Policy, args: Args, run_name: str, global_step: int) -> list[float]:
+    """Returns of eval_episodes deterministic episodes of policy, on an env of raw observations (the policy
+    normalises them)."""
     video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
-    envs = make_envs(dataclasses.replace(args, async_envs=False), 1, video_dir, evaluation=True)
-    set_env_statistics(envs, {k: v for k, v in env_stats.items() if k == "obs_rms"})
-    if args.norm_obs:
-        envs.set_attr("update_running_mean", [False])
-    agent.eval()
+    envs = make_envs(dataclasses.replace(args, async_envs=False, norm_obs=False), 1, video_dir, evaluation=True)
     returns = []
     obs, _ = envs.reset(seed=args.seed + 10_000)
-    with torch.inference_mode():
-        while len(returns) < args.eval_episodes:
-            action = agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32, device=device))
-            obs, _, _, _, infos = envs.step(action.cpu().numpy())
-            if "final_info" in infos and "episode" in infos["final_info"]:
-                returns.append(float(infos["final_info"]["episode"]["r"][0]))
+    while len(returns) < args.eval_episodes:
+        obs, _, _, _, infos = envs.step(policy(obs))
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns.append(float(infos["final_info"]["episode"]["r"][0]))
     envs.close()
+    if video_dir is not None:
+        print(f"videos of the evaluation episodes saved to {video_dir}/")
     return returns
 
 
@@ -1221,15 +1301,13 @@ def save_and_evaluate(
         )
         print(f"model saved to {run_dir / 'model.pt'}")
     if args.eval_episodes:
-        run_evaluation(agent, args, run_name, run_dir, env_stats, device, global_step)
+        run_evaluation(Policy(agent, args, env_stats, device), args, run_name, run_dir, global_step)
 
 
-def run_evaluation(
-    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
-) -> None:
+def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, global_step: int) -> None:
     if not args.eval_episodes:
         raise UsageError("--eval-only needs --eval-episodes N with N > 0")
-    returns = evaluate(agent, args, run_name, env_stats, device, global_step)
+    returns = evaluate(policy, args, run_name, global_step)
     # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
     with SummaryWriter(str(run_dir)) as writer:
         for episodic_return in returns:

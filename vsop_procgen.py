@@ -1073,6 +1073,33 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
+class Policy:
+    """A trained policy, for use in Python: numpy observations in (one [3, 64, 64] frame of bytes, or a batch),
+    numpy actions out. The network acts in eval mode (no dropout), as on the test envs; deterministic=True
+    takes the most probable action, False samples one. load_policy reads one from a run."""
+
+    def __init__(self, agent: Agent, device: torch.device):
+        self.agent, self.device = agent.eval(), device
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        with torch.inference_mode():
+            x = torch.as_tensor(obs.reshape((-1,) + obs.shape[-3:]), device=self.device)
+            action = self.agent.actor(self.agent.features(x)).argmax(-1) if deterministic else self.agent.act(x)[0]
+        return action.cpu().numpy().reshape(obs.shape[:-3])
+
+
+def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
+    refused with the error of the command line, as a UsageError)."""
+    _, state = load_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(Args)}
+    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
+    agent = Agent(state["agent"]["actor.weight"].shape[0], args).to(device)
+    agent.load_state_dict(state["agent"])
+    return Policy(agent, torch.device(device))
+
+
 # ---------------------------------------------------------------- runs
 
 

@@ -354,6 +354,9 @@ def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
         "rl-video-episode-1.mp4",
     ]
     assert (videos / "train-0" / "rl-video-episode-0.mp4").stat().st_size > 1000
+    # and the run says where they went
+    assert f"recording episodes of training env 0 to videos/{run_dir.name}/train-0/" in result.stdout
+    assert f"videos of the evaluation episodes saved to videos/{run_dir.name}/eval-256/" in result.stdout
     assert result.stderr.count("renders in software") == 1
 
 

@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
@@ -16,6 +18,7 @@ from tests.harness import ROOT, load_script, script_env
 SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
 CONTINUOUS = [s for s in SCRIPTS if s.endswith("_continuous")]
 MODULES = {script: load_script(script) for script in SCRIPTS}
+vsop = MODULES["vsop_continuous"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
@@ -71,3 +74,113 @@ def test_ctrl_c_twice_in_the_first_iteration_says_nothing_was_kept(tmp_path):
     assert err.splitlines()[-1] == (
         "vsop_continuous.py: interrupted; no checkpoint had been written yet: there is nothing to resume"
     )
+
+
+# ---------------------------------------------------------------- the policy API, continuous scripts
+
+
+def saved_run(module, folder: Path, **overrides):
+    """A run folder with model.pt and checkpoint.pt of an untrained Hopper-v4 agent whose env has seen some
+    steps (observation statistics that are not the identity) and whose first mean overshoots the action box."""
+    folder.mkdir(parents=True, exist_ok=True)
+    args = module.Args(env_id="Hopper-v4", save_model=True, cuda=False, progress=False, **overrides)
+    envs = module.make_envs(args, 1)
+    envs.reset(seed=0)
+    for _ in range(50):
+        envs.step(envs.action_space.sample())
+    stats = module.env_statistics(envs, args)
+    envs.close()
+    torch.manual_seed(0)
+    agent = module.Agent(11, 3, args)
+    with torch.no_grad():
+        agent.actor_mean[-1].bias[0] = 5.0  # the first action's mean outside [-1, 1]
+    model_args = dataclasses.replace(args, eval_episodes=0)  # model.pt only, no evaluation
+    module.save_and_evaluate(agent, model_args, folder.name, folder, stats, torch.device("cpu"), 100)
+    optimizer = module.make_optimizer(agent, args)
+    module.save_checkpoint(folder / "checkpoint.pt", agent, optimizer, stats, args, 100, 1)
+    return args, agent, stats
+
+
+def evaluation_actions(module, args, agent, stats, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """(raw first observations, actions) as the evaluation computed them before the policy API: envs that
+    normalise observations with the frozen statistics, the Gaussian mean in eval mode, the env's box."""
+    envs = module.make_envs(dataclasses.replace(args, async_envs=False), 1, evaluation=True)
+    module.set_env_statistics(envs, {"obs_rms": stats["obs_rms"]})
+    envs.set_attr("update_running_mean", [False])
+    agent.eval()
+    raw, actions = [], []
+    for seed in seeds:
+        obs, _ = envs.reset(seed=seed)
+        with torch.inference_mode():
+            actions.append(agent.actor_mean(torch.as_tensor(obs, dtype=torch.float32))[0].numpy().clip(-1, 1))
+        raw.append(gym.make("Hopper-v4").reset(seed=seed)[0])
+    envs.close()
+    return np.stack(raw), np.stack(actions)
+
+
+@pytest.mark.parametrize("script", CONTINUOUS)
+def test_load_policy_acts_as_the_evaluation_does(tmp_path, script):
+    module = MODULES[script]
+    args, agent, stats = saved_run(module, tmp_path / "run")
+    raw, expected = evaluation_actions(module, args, agent, stats, seeds=[1, 2, 3])
+    assert (np.abs(expected[:, 0]) == 1).all() and (np.abs(expected[:, 1:]) < 1).all()  # clipped, and not
+    for path in (tmp_path / "run", tmp_path / "run" / "model.pt", tmp_path / "run" / "checkpoint.pt"):
+        policy = module.load_policy(str(path))
+        for obs, action in zip(raw, expected):  # one observation, as the evaluation's one env gives them
+            single = policy(obs)
+            assert single.shape == (3,) and single.dtype == np.float32 and np.array_equal(single, action)
+        assert policy(raw).shape == (3, 3) and np.allclose(policy(raw), expected, rtol=1e-5, atol=1e-6)
+    sampled = policy(raw, deterministic=False)
+    assert sampled.shape == (3, 3) and not np.array_equal(sampled, expected) and (np.abs(sampled) <= 1).all()
+
+
+@pytest.mark.parametrize("script", CONTINUOUS)
+def test_load_policy_refuses_another_script_s_run_with_the_command_line_s_error(tmp_path, script):
+    other = "ppo_continuous" if script == "vsop_continuous" else "vsop_continuous"
+    saved_run(MODULES[other], tmp_path)
+    path = str(tmp_path / "model.pt")
+    with pytest.raises(MODULES[script].UsageError) as error:
+        MODULES[script].load_policy(path)
+    assert str(error.value) == f"--resume {path}: a checkpoint of {other}, not of {script}"
+
+
+def test_the_readme_s_policy_example_runs_one_episode(tmp_path, monkeypatch):
+    """The lines of the README that load a policy and run an episode in plain Gymnasium, as written there."""
+    saved_run(vsop, tmp_path / "runs" / "Hopper-v4__vsop_continuous__1__1700000000")
+    readme = (ROOT / "README.md").read_text()
+    example = readme[readme.index("```python\nimport gymnasium") + len("```python\n") :]
+    example = example[: example.index("```")]
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(ROOT))
+    namespace = {}
+    exec(example, namespace)
+    assert isinstance(namespace["episode_return"], float) and (namespace["terminated"] or namespace["truncated"])
+
+
+def test_a_misspelled_env_id_suggests_only_ids_that_can_train_here():
+    with pytest.raises(vsop.UsageError) as error:
+        vsop.validate_args(vsop.Args(env_id="Hopperr-v4"))
+    # Hopper-v3 is registered, but its env has moved to another package
+    assert str(error.value) == "unknown environment id 'Hopperr-v4'; did you mean Hopper-v4, Hopper-v5?"
+
+
+def test_resuming_with_another_env_names_both_and_a_note_names_what_is_not_carried_over(tmp_path, capsys):
+    run = tmp_path / "run"
+    saved_run(vsop, run, eval_episodes=3, capture_video=True)
+    capsys.readouterr()
+    args = vsop.parse_args(["--resume", str(run), "--env-id", "InvertedPendulum-v4"])
+    assert capsys.readouterr().err == (
+        "note: the run was started with --capture-video --eval-episodes 3, which --resume does not carry over "
+        "(a setting of each invocation); give it again to keep it\n"
+    )
+    assert vsop.parse_args(["--resume", str(run), "--eval-episodes", "3", "--capture-video"]).eval_episodes == 3
+    assert capsys.readouterr().err == ""
+    with pytest.raises(vsop.UsageError) as error:
+        vsop.main(args)
+    assert str(error.value) == (
+        f"--resume {run}: the saved network does not match these arguments (the run's Hopper-v4 has observations "
+        "11, actions 3; InvertedPendulum-v4 has observations 4, actions 1)"
+    )
+    with pytest.raises(vsop.UsageError) as error:
+        vsop.main(vsop.parse_args(["--resume", str(run), "--width", "64"]))
+    assert str(error.value).endswith(f"(changed: --width 64 (the run's: {vsop.Args().width}))")
