@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from tests.harness import ROOT, load_script, script_env
+from tests.procgen_fakes import FakeProcgen
 
 SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
 CONTINUOUS = [s for s in SCRIPTS if s.endswith("_continuous")]
@@ -184,3 +185,35 @@ def test_resuming_with_another_env_names_both_and_a_note_names_what_is_not_carri
     with pytest.raises(vsop.UsageError) as error:
         vsop.main(vsop.parse_args(["--resume", str(run), "--width", "64"]))
     assert str(error.value).endswith(f"(changed: --width 64 (the run's: {vsop.Args().width}))")
+
+
+# ---------------------------------------------------------------- the policy API, ProcGen scripts
+
+
+@pytest.mark.parametrize("script", [s for s in SCRIPTS if s.endswith("_procgen")])
+def test_procgen_load_policy_acts_as_the_test_envs_do(tmp_path, script):
+    module = MODULES[script]
+    args = module.Args(progress=False, cuda=False)
+    torch.manual_seed(0)
+    agent = module.Agent(15, args)
+    envs = module.EnvPoolVector(FakeProcgen([5, 7]), 2, args.gamma, scale_rewards=True)
+    envs.reset()
+    module.save_checkpoint(tmp_path / "checkpoint.pt", agent, module.make_optimizer(agent, args), envs, args, 0, 0)
+    policy = module.load_policy(str(tmp_path))
+    obs = np.random.default_rng(0).integers(0, 256, (4, 3, 64, 64), dtype=np.uint8)
+    agent.eval()
+    with torch.inference_mode():
+        logits = agent.actor(agent.features(torch.from_numpy(obs)))
+        first = agent.actor(agent.features(torch.from_numpy(obs[:1])))[0]
+        assert np.array_equal(policy(obs), logits.argmax(-1).numpy())
+        single = policy(obs[0])
+        assert single.shape == () and single == first.argmax().item()
+        # sampled: what the test envs are given, the network in eval mode
+        torch.manual_seed(1)
+        sampled = policy(obs, deterministic=False)
+        torch.manual_seed(1)
+        assert sampled.shape == (4,) and np.array_equal(sampled, agent.act(torch.from_numpy(obs))[0].numpy())
+    other = "ppo_procgen" if script == "vsop_procgen" else "vsop_procgen"
+    with pytest.raises(MODULES[other].UsageError) as error:
+        MODULES[other].load_policy(str(tmp_path))
+    assert str(error.value) == f"--resume {tmp_path}: a checkpoint of {script}, not of {other}"
