@@ -429,7 +429,7 @@ def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards():
     train_envs.close()
     count, mean = stats["obs_rms"][0].count, stats["obs_rms"][0].mean.copy()
     agent = vsop.Agent(11, 3, args)
-    returns = vsop.evaluate(agent, args, "unused", stats, torch.device("cpu"), 0)
+    returns = vsop.evaluate(vsop.Policy(agent, args, stats, torch.device("cpu")), args, "unused", 0)
     assert len(returns) == 2
     # the statistics evaluate() was given are the ones it used, unchanged by its episodes
     assert stats["obs_rms"][0].count == count and np.array_equal(stats["obs_rms"][0].mean, mean)
