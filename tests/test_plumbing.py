@@ -68,9 +68,13 @@ def test_ctrl_c_twice_in_the_first_iteration_says_nothing_was_kept(tmp_path):
     assert "| run folder runs/" in proc.stdout.readline()
     time.sleep(3)  # the rollout of 200,000 steps has started
     proc.send_signal(signal.SIGINT)
+    seen = []
+    while not seen or "stopping after this iteration" not in seen[-1]:  # the first signal has been handled
+        seen.append(proc.stderr.readline())
+        assert seen[-1], "".join(seen)
     time.sleep(1.5)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert err.splitlines()[-1] == (
         "vsop_continuous.py: interrupted; no checkpoint had been written yet: there is nothing to resume"
