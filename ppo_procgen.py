@@ -514,7 +514,10 @@ def main(args: Args) -> int:
             restore_checkpoint(checkpoint, agent, optimizer, envs)
         except (RuntimeError, ValueError, KeyError):
             close_envs(envs, test_envs)
-            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments "
+                f"({network_mismatch(args, checkpoint['args'])})"
+            ) from None
         global_step = checkpoint["global_step"]
         if start_iteration > num_iterations:
             close_envs(envs, test_envs)
@@ -870,6 +873,17 @@ def close_envs(*vector_envs: EnvPoolVector | None) -> None:
     for envs in vector_envs:
         if envs is not None:
             envs.close()
+
+
+def network_mismatch(args: Args, saved: dict) -> str:
+    """What differs between a run's saved arguments and these, for the error of a network that does not load
+    (every game has the same observations and actions, so it is a flag)."""
+    changed = [
+        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
+        for k, v in saved.items()
+        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
+    ]
+    return "changed: " + ", ".join(changed)
 
 
 # ---------------------------------------------------------------- checkpoints

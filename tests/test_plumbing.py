@@ -221,3 +221,19 @@ def test_procgen_load_policy_acts_as_the_test_envs_do(tmp_path, script):
     with pytest.raises(MODULES[other].UsageError) as error:
         MODULES[other].load_policy(str(tmp_path))
     assert str(error.value) == f"--resume {tmp_path}: a checkpoint of {script}, not of {other}"
+
+
+def test_procgen_resuming_with_another_network_names_the_changed_flag(tmp_path):
+    module = MODULES["vsop_procgen"]
+    args = module.Args(progress=False, cuda=False, compile=False, num_envs=2, num_steps=8, num_minibatches=2)
+    args = dataclasses.replace(args, test_envs=False)
+    agent = module.Agent(15, args)
+    envs = module.EnvPoolVector(FakeProcgen([5, 7]), 2, args.gamma, scale_rewards=True)
+    envs.reset()
+    module.save_checkpoint(tmp_path / "checkpoint.pt", agent, module.make_optimizer(agent, args), envs, args, 16, 1)
+    with pytest.raises(module.UsageError) as error:
+        module.main(module.parse_args(["--resume", str(tmp_path), "--no-spectral-norm"]))
+    assert str(error.value) == (
+        f"--resume {tmp_path}: the saved network does not match these arguments "
+        "(changed: --spectral-norm False (the run's: True))"
+    )
