@@ -679,7 +679,10 @@ def main(args: Args) -> int:
             restore_checkpoint(checkpoint, agent, optimizer, envs)
         except (RuntimeError, ValueError, KeyError):
             close_envs(envs, test_envs)
-            raise UsageError(f"--resume {args.resume}: the saved network does not match these arguments") from None
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments "
+                f"({network_mismatch(args, checkpoint['args'])})"
+            ) from None
         global_step = checkpoint["global_step"]
         if start_iteration > num_iterations:
             close_envs(envs, test_envs)
@@ -709,7 +712,7 @@ def main(args: Args) -> int:
             "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
         )
     checkpoint_path = run_dir / "checkpoint.pt"
-    stop = StopRequest()
+    stop = StopRequest(checkpoint_path)
     progress = Progress(args, num_iterations, global_step)
 
     def on_episode(kind: str, step: int, episodic_return: float, length: int) -> None:
@@ -1020,9 +1023,12 @@ def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = Fals
             start_level=args.start_level if num_levels else 0,
         )
     except ImportError as e:
-        if "libQt5" in str(e):
+        # EnvPool 1.2.5 says "EnvPool Procgen requires the system Qt 5 runtime ..." and names the dev packages;
+        # the loader's own error, its cause, names the library that is missing
+        if "Qt 5" in str(e) or "libQt5" in str(e):
             raise UsageError(
-                f"EnvPool's ProcGen needs the Qt 5 runtime ({e}); on Debian or Ubuntu: apt-get install libqt5gui5"
+                f"EnvPool's ProcGen needs the Qt 5 runtime ({e.__cause__ or e}); on Debian or Ubuntu: "
+                "apt-get install libqt5gui5 (Fedora: dnf install qt5-qtbase)"
             ) from None
         raise UsageError(f"cannot make environment {task_id!r}: {type(e).__name__}: {e}") from None
     return EnvPoolVector(env, args.num_envs, args.gamma, scale_rewards)
@@ -1032,6 +1038,17 @@ def close_envs(*vector_envs: EnvPoolVector | None) -> None:
     for envs in vector_envs:
         if envs is not None:
             envs.close()
+
+
+def network_mismatch(args: Args, saved: dict) -> str:
+    """What differs between a run's saved arguments and these, for the error of a network that does not load
+    (every game has the same observations and actions, so it is a flag)."""
+    changed = [
+        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
+        for k, v in saved.items()
+        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
+    ]
+    return "changed: " + ", ".join(changed)
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -1130,6 +1147,33 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
+class Policy:
+    """A trained policy, for use in Python: numpy observations in (one [3, 64, 64] frame of bytes, or a batch),
+    numpy actions out. The network acts in eval mode (no dropout), as on the test envs; deterministic=True
+    takes the most probable action, False samples one. load_policy reads one from a run."""
+
+    def __init__(self, agent: Agent, device: torch.device):
+        self.agent, self.device = agent.eval(), device
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        with torch.inference_mode():
+            x = torch.as_tensor(obs.reshape((-1,) + obs.shape[-3:]), device=self.device)
+            action = self.agent.actor(self.agent.features(x)).argmax(-1) if deterministic else self.agent.act(x)[0]
+        return action.cpu().numpy().reshape(obs.shape[:-3])
+
+
+def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
+    refused with the error of the command line, as a UsageError)."""
+    _, state = load_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(Args)}
+    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
+    agent = Agent(state["agent"]["actor.weight"].shape[0], args).to(device)
+    agent.load_state_dict(state["agent"])
+    return Policy(agent, torch.device(device))
+
+
 # ---------------------------------------------------------------- runs
 
 
@@ -1162,8 +1206,8 @@ class StopRequest:
     (a launcher such as `uv run` forwards the signal that the process group already received).
     """
 
-    def __init__(self):
-        self.requested_at = None
+    def __init__(self, checkpoint_path: Path):
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
@@ -1180,7 +1224,9 @@ class StopRequest:
                 flush=True,
             )
         elif time.monotonic() - self.requested_at > 1.0:
-            raise KeyboardInterrupt
+            if self.checkpoint_path.exists():
+                raise KeyboardInterrupt(f"the last checkpoint written, {self.checkpoint_path}, is kept")
+            raise KeyboardInterrupt("no checkpoint had been written yet: there is nothing to resume")
 
 
 class Progress:
@@ -1246,8 +1292,14 @@ class Progress:
 def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
     """One line before training: what runs, where its logs go, and how."""
     config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
+    batch_size = args.num_envs * args.num_steps
+    iterations = args.total_timesteps // batch_size
+    steps = f"{iterations * batch_size:,} steps"
+    if iterations * batch_size != args.total_timesteps:
+        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
     print(
-        f"{SCRIPT}.py: {args.env_id} for {args.total_timesteps:,} steps | exp_name {args.exp_name} | "
+        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
         f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
         f"compile {'on' if compiled else 'off'}",
         flush=True,
@@ -1283,6 +1335,6 @@ if __name__ == "__main__":
     except Diverged as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(3)
-    except KeyboardInterrupt:
-        print(f"{SCRIPT}.py: interrupted; the last checkpoint written is kept", file=sys.stderr)
+    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+        print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)
