@@ -10,7 +10,6 @@ ratio are printed. A second pass would run the spectral norm's power iteration i
 graph, so both variants read u and v as copies, as torch's spectral_norm parametrisation does in training mode.
 """
 
-import argparse
 import dataclasses
 import sys
 import time
@@ -19,15 +18,19 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if __package__ in (None, ""):  # run as a file: make the `benchmark` package and the scripts importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 import vsop_procgen as vsop  # noqa: E402
+from benchmark.common import ArgumentParser, exit_on_usage_error  # noqa: E402
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minibatch", type=int, default=256)
-    parser.add_argument("--repeats", type=int, default=10)
-    cli = parser.parse_args()
+@exit_on_usage_error
+def main(argv: list[str] | None = None) -> int:
+    parser = ArgumentParser(prog="torso_passes.py", description=__doc__)
+    parser.add_argument("--minibatch", type=int, default=256, help="observations in the minibatch")
+    parser.add_argument("--repeats", type=int, default=10, help="timed steps of each variant")
+    cli = parser.parse_args(argv)
     torch.set_num_threads(1)
     vsop.SpectralNorm.sigma = lambda self: torch.dot(self.u.clone(), torch.mv(self.layer.weight, self.v.clone()))
     torch.manual_seed(0)
@@ -66,7 +69,8 @@ def main() -> None:
         f"minibatch {n}: one pass {median['one pass'] * 1000:.0f} ms, two passes {median['two passes'] * 1000:.0f} ms, "
         f"ratio {median['two passes'] / median['one pass']:.2f}"
     )
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
