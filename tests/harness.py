@@ -2,6 +2,7 @@
 
 import importlib.util
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +42,20 @@ def run_script(name: str, *args: str, cwd: Path, timeout: float = 300, **kwargs)
         timeout=timeout,
         **kwargs,
     )
+
+
+def run_in_process(module, argv: list[str], folder) -> int:
+    """module.main(module.parse_args(argv)) in this process, its runs/ in folder: no start-up of a process of its
+    own. The signal handlers that main installs are put back afterwards."""
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        return module.main(module.parse_args(argv))
+    finally:
+        os.chdir(cwd)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
 
 
 def run_dirs(cwd: Path) -> list[Path]:

@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, load_script, run_dirs, run_script, scalars, script_env
-from tests.test_continuous_runs import run_in_process
+from tests.harness import ROOT, load_script, run_dirs, run_in_process, run_script, scalars, script_env
 
 a3c = load_script("a3c_continuous")
 FAST = ["--env-id", "Hopper-v4", "--no-compile", "--no-cuda", "--no-progress"]

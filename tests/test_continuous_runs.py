@@ -5,7 +5,6 @@ script of the family; the plumbing they share byte for byte (tests/test_script_f
 vsop_continuous.py.
 """
 
-import os
 import random
 import signal
 import subprocess
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars, script_env
+from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_in_process, run_script, scalars, script_env
 
 vsop = load_script("vsop_continuous")
 SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
@@ -392,20 +391,6 @@ TABLE_7 = {
 TABLE_7["vsop"].update(update_epochs=8, max_grad_norm=1.9)
 TABLE_7["ppo"].update(update_epochs=3, max_grad_norm=3.4)
 TABLE_7["a3c"].update(update_epochs=1, max_grad_norm=3.8)
-
-
-def run_in_process(module, argv: list[str], folder) -> int:
-    """module.main(module.parse_args(argv)) in this process, its runs/ in folder: no start-up of a process of its
-    own. The signal handlers that main installs are put back afterwards."""
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
-        return module.main(module.parse_args(argv))
-    finally:
-        os.chdir(cwd)
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
 
 
 @pytest.mark.parametrize("config", TABLE_7)

@@ -11,14 +11,13 @@ import dataclasses
 import json
 import math
 import os
-import signal
 
 import numpy as np
 import pytest
 import torch
 
 from benchmark import gpu_check
-from tests.harness import ROOT, load_script, run_dirs
+from tests.harness import ROOT, load_script, run_dirs, run_in_process
 
 SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
 # imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
@@ -74,26 +73,12 @@ def running_on_one_gpu(monkeypatch):
     return calls
 
 
-def main_in(module, argv: list[str], folder) -> int:
-    """module.main(module.parse_args(argv)) with folder as the working directory; main's signal handlers are
-    put back afterwards."""
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    cwd = os.getcwd()
-    os.chdir(folder)
-    try:
-        return module.main(module.parse_args(argv))
-    finally:
-        os.chdir(cwd)
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
-
-
 SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2", "--update-epochs", "1"]
 SMOKE += ["--checkpoint-every", "256", "--no-compile", "--no-cuda", "--no-progress"]
 
 
 def test_a_no_cuda_run_never_initialises_cuda_and_resumes_a_checkpoint_of_two_gpus(tmp_path, two_visible_gpus):
-    assert main_in(vsop, [*SMOKE, "--total-timesteps", "512"], tmp_path) == 0
+    assert run_in_process(vsop, [*SMOKE, "--total-timesteps", "512"], tmp_path) == 0
     assert two_visible_gpus == []  # two iterations, two checkpoints, and CUDA was never initialised
     assert os.environ["CUDA_VISIBLE_DEVICES"] == ""  # hidden from the env workers too
     (run_dir,) = run_dirs(tmp_path)
@@ -103,7 +88,7 @@ def test_a_no_cuda_run_never_initialises_cuda_and_resumes_a_checkpoint_of_two_gp
     # a checkpoint as earlier versions wrote it on a machine with two GPUs: the state of each
     state["rng"]["cuda"] = [cuda_state(1), cuda_state(2)]
     torch.save(state, run_dir / "checkpoint.pt")
-    assert main_in(vsop, ["--resume", str(run_dir), "--total-timesteps", "768", "--no-progress"], tmp_path) == 0
+    assert run_in_process(vsop, ["--resume", str(run_dir), "--total-timesteps", "768", "--no-progress"], tmp_path) == 0
     assert two_visible_gpus == []
     assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["global_step"] == 768
 
