@@ -6,6 +6,11 @@ usage line). A name may differ only if ALGORITHM_SPECIFIC says why. The rule is 
 new script of a family is covered without editing this test. A name that all but a few scripts share may
 differ in those few if SCRIPT_SPECIFIC names them and says why; the others still have to agree, and a
 version that ADDS_LINES_ONLY names may only add lines to the one they share.
+
+Across families: an algorithm's continuous and discrete scripts (vsop_continuous.py, vsop_discrete.py) are
+the same code but for the action space, so every name they both define is the same, the ones
+ACTION_SPACE_SPECIFIC names aside; and the discrete family's categorical log-probability is the ProcGen
+family's.
 """
 
 import ast
@@ -17,7 +22,7 @@ import pytest
 
 from tests.harness import ROOT, load_script
 
-FAMILIES = {"continuous": sorted(ROOT.glob("*_continuous.py")), "procgen": sorted(ROOT.glob("*_procgen.py"))}
+FAMILIES = {family: sorted(ROOT.glob(f"*_{family}.py")) for family in ("continuous", "discrete", "procgen")}
 
 # names whose code is the algorithm, and so may differ between the scripts that define them
 ALGORITHM_SPECIFIC = {
@@ -33,12 +38,26 @@ ALGORITHM_SPECIFIC = {
 # names algorithm-specific in one family only, on top of ALGORITHM_SPECIFIC
 FAMILY_SPECIFIC = {
     "continuous": {},
+    "discrete": {},
     "procgen": {"torso": "the IMPALA CNN, or with consistent dropout and a spectrally normalised dense layer"},
 }
 # names that the scripts share except the ones named here, and why those differ
 SCRIPT_SPECIFIC = {
     "Agent": {"rmpg_continuous.py": "a critic Q(s, a) of observation and action, and V(s) as its mean over pi"},
     "main": {"a3c_continuous.py": "hands the training to the asynchronous workers under --num-workers N > 1"},
+}
+# names that differ between an algorithm's continuous and discrete scripts, and why
+ACTION_SPACE_SPECIFIC = {
+    "Args": "the default env id",
+    "Agent": "a diagonal Gaussian policy, or a categorical one over the actor's logits",
+    "collect_rollout": "the log-probabilities of the sampled actions under the policy head",
+    "rollout_and_advantages": "the actor whose dropout masks are drawn at once: actor_mean, or actor",
+    "update": "actions as vectors, or as indices",
+    "main": "the network's output size: the action dimension, or the number of actions",
+    "make_env": "ClipAction where there is an action box",
+    "make_envs": "the action space the script refuses: all but a Box, or a Box (naming the other script)",
+    "trainable": "the action space of the scripts: Box, or Discrete",
+    "Policy": "the Gaussian mean clipped to the action box, or the most probable action",
 }
 # (name, script) of SCRIPT_SPECIFIC whose version is the shared one with lines added, and nothing else changed
 ADDS_LINES_ONLY = {("main", "a3c_continuous.py")}
@@ -179,3 +198,50 @@ def test_each_script_s_config_holds_its_defaults(path):
     defaults = script.Args()
     assert {key: getattr(defaults, key) for key in values} == values
     script.validate_args(dataclasses.replace(defaults, **values))
+
+
+def twins() -> list[tuple[Path, Path]]:
+    """(continuous script, discrete script) of every algorithm that has both."""
+    discrete = {path.stem.removesuffix("_discrete"): path for path in FAMILIES["discrete"]}
+    return [
+        (path, discrete[algo])
+        for path in FAMILIES["continuous"]
+        if (algo := path.stem.removesuffix("_continuous")) in discrete
+    ]
+
+
+def twin_differences(continuous: Path, discrete: Path, exempt: dict[str, str] = ACTION_SPACE_SPECIFIC) -> list[str]:
+    """The names both scripts define whose code differs, those of exempt aside."""
+    a, b = definitions(continuous), definitions(discrete)
+    return [
+        f"{name} differs: {continuous.name} | {discrete.name}"
+        for name in a
+        if name in b and name not in exempt and a[name] != b[name]
+    ]
+
+
+@pytest.mark.parametrize("pair", twins(), ids=lambda pair: pair[1].stem)
+def test_continuous_and_discrete_scripts_differ_only_in_the_action_space(pair):
+    problems = twin_differences(*pair)
+    assert not problems, "\n".join(problems)
+
+
+def test_action_space_exceptions_are_needed():
+    """Every name of ACTION_SPACE_SPECIFIC differs in some pair of twins (else drop it); vsop and ppo have both."""
+    assert {discrete.name for _, discrete in twins()} >= {"vsop_discrete.py", "ppo_discrete.py"}
+    differing = {line.split()[0] for pair in twins() for line in twin_differences(*pair, exempt={})}
+    assert set(ACTION_SPACE_SPECIFIC) <= differing, set(ACTION_SPACE_SPECIFIC) - differing
+
+
+def test_twin_comparison_finds_a_changed_line(tmp_path):
+    """A changed line in a name the twins share is reported; one in an ACTION_SPACE_SPECIFIC name is not."""
+    continuous, discrete = ROOT / "vsop_continuous.py", ROOT / "vsop_discrete.py"
+    changed = tmp_path / "vsop_discrete.py"
+    text = discrete.read_text().replace("stamp += 1", "stamp += 2")
+    changed.write_text(text.replace("logits = self.actor(obs)", "logits = self.actor(obs) * 1"))
+    assert twin_differences(continuous, changed) == ["new_run_name differs: vsop_continuous.py | vsop_discrete.py"]
+
+
+def test_the_discrete_family_s_categorical_log_prob_is_the_procgen_family_s():
+    versions = {definitions(path)["categorical_log_prob"] for path in FAMILIES["discrete"] + FAMILIES["procgen"]}
+    assert len(versions) == 1
