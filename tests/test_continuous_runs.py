@@ -5,6 +5,7 @@ script of the family; the plumbing they share byte for byte (tests/test_script_f
 vsop_continuous.py.
 """
 
+import math
 import os
 import random
 import signal
@@ -392,6 +393,14 @@ TABLE_7 = {
 TABLE_7["vsop"].update(update_epochs=8, max_grad_norm=1.9)
 TABLE_7["ppo"].update(update_epochs=3, max_grad_norm=3.4)
 TABLE_7["a3c"].update(update_epochs=1, max_grad_norm=3.8)
+# what Table 7 leaves out, from the authors' vsop_classic.py, ppo_classic.py and their tune_*_classic.py
+CLASSIC_AUTHORS = dict(total_timesteps=500_000, anneal_lr=True, adam_eps=1e-5, norm_obs=False, norm_reward=False)
+CLASSIC_AUTHORS = {
+    # their VSOP's VF_COEF 0.5 weighs mean((V - R)^2): 1.0 on the script's 0.5 * mean((V - R)^2)
+    "vsop": dict(CLASSIC_AUTHORS, vf_coef=1.0, dropout_rate=0.0, spectral_norm=False, num_weight_decay=math.inf),
+    "ppo": dict(CLASSIC_AUTHORS, vf_coef=0.5, norm_adv=True, clip_vloss=True),
+    "a3c": {},
+}
 
 
 def run_in_process(module, argv: list[str], folder) -> int:
@@ -414,7 +423,7 @@ def test_classic_control_presets_run_on_pendulum(tmp_path, capsys, config):
     path = ROOT / "configs" / "classic" / f"{config}.toml"
     values = module.load_config(str(path))
     common = dict(gamma=0.99, width=64, activation="tanh", ent_coef=0.01)
-    assert values == {**common, **TABLE_7[config]}
+    assert values == {**common, **TABLE_7[config], **CLASSIC_AUTHORS[config]}
     steps = 2 * values["num_envs"] * values["num_steps"]
     flags = ["--config", str(path), "--env-id", "Pendulum-v1", "--total-timesteps", str(steps), *SHORT[-2:]]
     assert run_in_process(module, [*flags, "--no-compile"], tmp_path) == 0
