@@ -152,6 +152,28 @@ MUTATIONS = [
         "loss = pg_loss + args.ent_coef * entropy_loss + args.vf_coef * v_loss",
         ("tests/test_ppo_continuous.py",),
     ),
+    # dpo_continuous.py
+    Mutation(
+        "dpo_continuous.py",
+        "drift sign flipped",
+        "pg_loss = -(ratio * advantages - drift).mean()",
+        "pg_loss = -(ratio * advantages + drift).mean()",
+        ("tests/test_dpo.py",),
+    ),
+    Mutation(
+        "dpo_continuous.py",
+        "drift branches swapped",
+        "        advantages >= 0,\n",
+        "        advantages < 0,\n",
+        ("tests/test_dpo.py",),
+    ),
+    Mutation(
+        "dpo_continuous.py",
+        "beta in alpha's branch",
+        "args.alpha * torch.tanh(gain_pos / args.alpha)",
+        "args.beta * torch.tanh(gain_pos / args.beta)",
+        ("tests/test_dpo.py",),
+    ),
     # vsppo_continuous.py
     Mutation(
         "vsppo_continuous.py",
