@@ -4,13 +4,14 @@ Asynchronous Advantage Actor-Critic (Mnih et al., 2016), the algorithm that VSOP
 "ReLU to the Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages", Jesson et al. (ICML
 2024), arXiv:2306.01460: the policy gradient -mean(A log pi) with the plain advantage (no ratio, no
 clipping of the objective), the value loss 0.5 * mean((V - R)^2), n-step returns (GAE with lambda 1) of
-5-step rollouts, RMSprop, separate actor and critic networks.
+5-step rollouts, RMSprop (Adam with --optimizer adam, as the paper's gymnax runs), separate actor and critic
+networks.
 
 By default one synchronous worker, which is how the paper's A3C numbers were made: the training loop of
 the other scripts of the family, with 5-step rollouts. `--num-workers N` with N > 1 runs A3C as Mnih et
 al. describe it: N worker processes, each with its own envs, normalisation statistics and random number
 stream, each computing gradients on its own rollouts and applying them lock-free (Hogwild, Niu et al.,
-2011) to one model in shared memory, with shared RMSprop statistics; only the count of iterations is
+2011) to one model in shared memory, with shared optimiser statistics; only the count of iterations is
 synchronised. The main process logs what the workers report, checkpoints and evaluates the shared model.
 `diff a3c_continuous.py vsop_continuous.py` shows what VSOP changes (and these workers).
 
@@ -112,8 +113,10 @@ class Args:
     """total timesteps of the experiment"""
     learning_rate: float = 7e-4
     """the learning rate of the optimizer"""
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    """the optimizer: RMSprop, as in A3C and the paper's MuJoCo runs, or Adam, as in its gymnax runs"""
     adam_eps: float = 3e-6
-    """the epsilon of the optimizer (RMSprop)"""
+    """the epsilon of the optimizer (RMSprop or Adam)"""
     num_workers: int = 1
     """worker processes: 1 trains synchronously (the paper's A3C), N > 1 asynchronously (Hogwild)"""
     num_envs: int = 1
@@ -208,8 +211,10 @@ def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, logstd: torch.Te
 
 
 def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
-    """RMSprop, as in A3C, with torch's smoothing constant alpha = 0.99; foreach: one kernel per operation for
-    all parameters instead of one per parameter, which matters at 5 steps an update."""
+    """RMSprop, as in A3C, with torch's smoothing constant alpha = 0.99, or Adam without weight decay; foreach: one
+    kernel per operation for all parameters instead of one per parameter, which matters at 5 steps an update."""
+    if args.optimizer == "adam":
+        return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, foreach=True)
     return torch.optim.RMSprop(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, alpha=0.99, foreach=True)
 
 
@@ -604,7 +609,7 @@ def async_worker(
 ) -> None:
     """One asynchronous worker, a process of its own: until the budget is spent or halt is set, it claims the next
     iteration, runs it on the shared agent with its own envs and applies the update, lock-free, to the shared
-    parameters with the shared RMSprop statistics (Hogwild: the parameters it reads may change under it).
+    parameters with the shared optimiser statistics (Hogwild: the parameters it reads may change under it).
 
     It sends train_asynchronously its episodes, the losses of the iterations that end a log_every interval, its
     envs' normalisation statistics once per checkpoint_every interval and when it stops, or its error.
@@ -667,14 +672,17 @@ def async_worker(
 
 
 def share_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
-    """Move RMSprop's statistics to shared memory, creating them first as its first step would (no momentum, not
-    centred): torch creates them lazily, in the memory of the process that takes the first step."""
+    """Move the optimiser's statistics to shared memory, creating them first as its first step would (RMSprop: no
+    momentum, not centred; Adam: not AMSGrad): torch creates them lazily, in the memory of the process that takes
+    the first step."""
+    moments = ["square_avg"] if isinstance(optimizer, torch.optim.RMSprop) else ["exp_avg", "exp_avg_sq"]
     for group in optimizer.param_groups:
         for p in group["params"]:
             state = optimizer.state[p]
             if not state:
                 state["step"] = torch.zeros(())
-                state["square_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                for name in moments:
+                    state[name] = torch.zeros_like(p, memory_format=torch.preserve_format)
             for value in state.values():
                 value.share_memory_()
 

@@ -77,8 +77,9 @@ def test_lambda_one_gives_n_step_returns():
 
 def test_rmsprop_with_the_table_s_epsilon():
     args = make_args()
+    assert args.optimizer == "rmsprop"
     optimizer = a3c.make_optimizer(a3c.Agent(3, 1, args), args)
-    assert isinstance(optimizer, torch.optim.RMSprop)
+    assert type(optimizer) is torch.optim.RMSprop
     group = optimizer.param_groups[0]
     assert (group["lr"], group["eps"], group["alpha"], group["momentum"], group["centered"]) == (
         7e-4,
@@ -87,25 +88,47 @@ def test_rmsprop_with_the_table_s_epsilon():
         0,
         False,
     )
+    assert (group["weight_decay"], group["foreach"]) == (0, True)
 
 
-def test_shared_optimizer_state_is_the_state_of_a_first_step():
-    """share_optimizer_state creates what RMSprop's first step creates, so a step from it is a first step."""
-    args = make_args()
+def test_adam_with_the_given_epsilon():
+    args = make_args(optimizer="adam", adam_eps=1e-5, learning_rate=5.5e-4)
+    optimizer = a3c.make_optimizer(a3c.Agent(3, 1, args), args)
+    assert type(optimizer) is torch.optim.Adam
+    group = optimizer.param_groups[0]
+    assert (group["lr"], group["eps"], group["betas"], group["weight_decay"]) == (5.5e-4, 1e-5, (0.9, 0.999), 0)
+    assert (group["amsgrad"], group["foreach"]) == (False, True)
+
+
+def test_an_unknown_optimizer_is_refused_by_the_command_line(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        a3c.parse_args(["--optimizer", "sgd"])
+    assert exit_.value.code == 2 and "sgd" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("optimizer", ["rmsprop", "adam"])
+def test_shared_optimizer_state_is_the_state_of_a_first_step(optimizer):
+    """share_optimizer_state creates what the optimiser's first step creates, so a step from it is a first step."""
+    args = make_args(optimizer=optimizer)
     torch.manual_seed(0)
     agents = [a3c.Agent(3, 2, args) for _ in range(2)]
     agents[1].load_state_dict(agents[0].state_dict())
     optimizers = [a3c.make_optimizer(agent, args) for agent in agents]
     a3c.share_optimizer_state(optimizers[1])
     assert all(v.is_shared() for s in optimizers[1].state.values() for v in s.values())
-    for agent, optimizer in zip(agents, optimizers):
-        for p in agent.parameters():
-            p.grad = torch.ones_like(p)
-        optimizer.step()
+    for step in range(2):
+        for agent in agents:
+            for p in agent.parameters():
+                p.grad = torch.full_like(p, 1.0 + step)
+        for optimizer_ in optimizers:
+            optimizer_.step()
     for (name, a), b in zip(agents[0].state_dict().items(), agents[1].state_dict().values()):
         assert torch.equal(a, b), name
     plain, shared = optimizers[0].state_dict()["state"], optimizers[1].state_dict()["state"]
+    assert all(plain[i].keys() == shared[i].keys() for i in plain)
     assert all(torch.equal(plain[i][k], shared[i][k]) for i in plain for k in plain[i])
+    # the shared tensors are the ones updated in place, which is what the workers see
+    assert all(v.is_shared() for s in optimizers[1].state.values() for v in s.values())
 
 
 def test_worker_statistics_split_and_merge_a_checkpoint_s():
