@@ -392,13 +392,13 @@ TABLE_7 = {
 TABLE_7["vsop"].update(update_epochs=8, max_grad_norm=1.9)
 TABLE_7["ppo"].update(update_epochs=3, max_grad_norm=3.4)
 TABLE_7["a3c"].update(update_epochs=1, max_grad_norm=3.8)
-# what Table 7 leaves out, from the authors' vsop_classic.py, ppo_classic.py and their tune_*_classic.py
+# what Table 7 leaves out, from the authors' {vsop,ppo,a3c}_classic.py and their tune_*_classic.py
 CLASSIC_AUTHORS = dict(total_timesteps=500_000, anneal_lr=True, adam_eps=1e-5, norm_obs=False, norm_reward=False)
 CLASSIC_AUTHORS = {
-    # their VSOP's VF_COEF 0.5 weighs mean((V - R)^2): 1.0 on the script's 0.5 * mean((V - R)^2)
+    # their VSOP's and A3C's VF_COEF 0.5 weighs mean((V - R)^2): 1.0 on the script's 0.5 * mean((V - R)^2)
     "vsop": dict(CLASSIC_AUTHORS, vf_coef=1.0, dropout_rate=0.0, spectral_norm=False, num_weight_decay=math.inf),
     "ppo": dict(CLASSIC_AUTHORS, vf_coef=0.5, norm_adv=True, clip_vloss=True),
-    "a3c": {},
+    "a3c": dict(CLASSIC_AUTHORS, vf_coef=1.0, optimizer="adam"),  # Adam there, as for the other methods
 }
 
 
