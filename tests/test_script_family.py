@@ -44,7 +44,10 @@ FAMILY_SPECIFIC = {
 # names that the scripts share except the ones named here, and why those differ
 SCRIPT_SPECIFIC = {
     "Agent": {"rmpg_continuous.py": "a critic Q(s, a) of observation and action, and V(s) as its mean over pi"},
-    "main": {"a3c_continuous.py": "hands the training to the asynchronous workers under --num-workers N > 1"},
+    "main": {
+        "a3c_continuous.py": "hands the training to the asynchronous workers under --num-workers N > 1",
+        "a3c_discrete.py": "hands the training to the asynchronous workers under --num-workers N > 1",
+    },
 }
 # names that differ between an algorithm's continuous and discrete scripts, and why
 ACTION_SPACE_SPECIFIC = {
@@ -60,7 +63,7 @@ ACTION_SPACE_SPECIFIC = {
     "Policy": "the Gaussian mean clipped to the action box, or the most probable action",
 }
 # (name, script) of SCRIPT_SPECIFIC whose version is the shared one with lines added, and nothing else changed
-ADDS_LINES_ONLY = {("main", "a3c_continuous.py")}
+ADDS_LINES_ONLY = {("main", "a3c_continuous.py"), ("main", "a3c_discrete.py")}
 BANNER = "# Plumbing:"
 
 

@@ -1,0 +1,1540 @@
+"""A3C for discrete actions (any Gymnasium env with a Discrete action space and a Box observation): advantage
+actor-critic, synchronous or asynchronous.
+
+Asynchronous Advantage Actor-Critic (Mnih et al., 2016), the algorithm that VSOP changes in three ways in
+"ReLU to the Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages", Jesson et al. (ICML
+2024), arXiv:2306.01460: the policy gradient -mean(A log pi) with the plain advantage (no ratio, no
+clipping of the objective), the value loss 0.5 * mean((V - R)^2), n-step returns (GAE with lambda 1) of
+5-step rollouts, RMSprop (Adam with --optimizer adam, as the paper's gymnax runs), separate actor and critic
+networks.
+
+By default one synchronous worker, which is how the paper's A3C numbers were made. `--num-workers N` with
+N > 1 runs N asynchronous worker processes that apply their updates lock-free (Hogwild) to one shared model
+with shared optimiser statistics, as a3c_continuous.py describes.
+
+a3c_continuous.py with a categorical policy over the actor's logits; observations are flattened. The
+defaults other than the env id are still a3c_continuous.py's (the paper's Table 3, for MuJoCo: RMSprop);
+configs/classic/a3c.toml holds the settings of the paper's Classic Control runs (Adam).
+`diff a3c_discrete.py vsop_discrete.py` shows what VSOP changes (and these workers).
+
+Usage:
+    python a3c_discrete.py --config configs/classic/a3c.toml --env-id CartPole-v1
+    python a3c_discrete.py --config configs/classic/a3c.toml --env-id Acrobot-v1 --seed 2
+    python a3c_discrete.py --config configs/classic/a3c.toml --env-id CartPole-v1 --num-workers 2
+    python a3c_discrete.py --resume runs/CartPole-v1__a3c__1__1700000000
+    python a3c_discrete.py --eval-only --resume runs/CartPole-v1__a3c__1__1700000000 --eval-episodes 10
+"""
+
+import collections
+import copy
+import dataclasses
+import datetime
+import difflib
+import functools
+import importlib.util
+import math
+import multiprocessing
+import os
+import queue
+import random
+import shutil
+import signal
+import sys
+import time
+import tomllib
+import traceback
+import types
+import typing
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from gymnasium.vector import AutoresetMode
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+SCRIPT = Path(__file__).stem
+
+
+@dataclass
+class Args:
+    exp_name: Annotated[
+        str, tyro.conf.arg(help_behavior_hint=f"(default: the --config file's name, else {SCRIPT})")
+    ] = SCRIPT
+    """the name of this experiment; part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    config: str | None = None
+    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    torch_threads: int = 1
+    """CPU threads for torch; one is fastest for these small networks"""
+    compile: bool = True
+    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    track: bool = False
+    """track the run with Weights and Biases"""
+    wandb_project_name: str = "vsop"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    capture_video: bool = False
+    """record videos of the evaluation episodes (and of training env 0) to videos/{run_name}/"""
+    progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
+        default_factory=sys.stdout.isatty
+    )
+    """show a progress bar; plain log lines otherwise"""
+
+    log_every: int = 256
+    """log the losses, learning rate and SPS and show the progress every this many steps (and at the end)"""
+
+    # Checkpoints and evaluation
+    checkpoint_every: int = 20480
+    """write runs/{run_name}/checkpoint.pt every this many steps (and at the end; 0 disables)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (the file or its run folder)"""
+    save_model: bool = False
+    """write runs/{run_name}/model.pt at the end"""
+    eval_episodes: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, with --eval-only 10)")] = 0
+    """evaluate the final policy deterministically for this many episodes"""
+    eval_only: bool = False
+    """only evaluate the policy of --resume, no training"""
+
+    # Algorithm (defaults: the paper's Table 3, A3C column, as a3c_continuous.py; the env id aside)
+    env_id: str = "CartPole-v1"
+    """the id of the environment"""
+    total_timesteps: int = 3_000_000
+    """total timesteps of the experiment"""
+    learning_rate: float = 7e-4
+    """the learning rate of the optimizer"""
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    """the optimizer: RMSprop, as in A3C and the paper's MuJoCo runs, or Adam, as in its gymnax runs"""
+    adam_eps: float = 3e-6
+    """the epsilon of the optimizer (RMSprop or Adam)"""
+    num_workers: int = 1
+    """worker processes: 1 trains synchronously (the paper's A3C), N > 1 asynchronously (Hogwild)"""
+    num_envs: int = 1
+    """the number of parallel environments (of each worker)"""
+    async_envs: bool = False
+    """step the environments in subprocesses (AsyncVectorEnv)"""
+    num_steps: int = 5
+    """the number of steps to run in each environment per rollout"""
+    anneal_lr: bool = True
+    """anneal the learning rate linearly to 0"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 1.0
+    """the lambda of generalised advantage estimation; 1 gives A3C's n-step returns"""
+    num_minibatches: int = 1
+    """the number of minibatches per epoch"""
+    update_epochs: int = 1
+    """the number of epochs over each rollout"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss 0.5 * mean((V - R)^2)"""
+    max_grad_norm: float = 0.5
+    """the maximum norm for gradient clipping"""
+    norm_obs: bool = True
+    """normalise observations by running mean and variance (clipped to +-10)"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return (clipped to +-10)"""
+    bootstrap_truncated: bool = False
+    """bootstrap truncated episodes with the critic's value of the final observation instead of treating them as ends"""
+
+    # Network
+    width: int = 64
+    """width of the hidden layers"""
+    activation: Literal["relu", "tanh"] = "tanh"
+    """activation of the hidden layers"""
+
+
+def validate_algorithm_args(args: Args) -> None:
+    """Reject settings of this algorithm that cannot train (validate_args checks the ones all scripts share)."""
+    if args.num_workers <= 0:
+        raise UsageError(f"--num-workers must be positive, got {args.num_workers}")
+    if args.num_workers > 1 and args.async_envs:
+        raise UsageError("--async-envs needs --num-workers 1: each asynchronous worker steps its own envs")
+
+
+# ---------------------------------------------------------------- network
+
+
+def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(in_dim: int, out_dim: int, out_gain: float, args: Args) -> nn.Sequential:
+    """Two hidden layers, each followed by the activation; a linear output layer."""
+    activation = {"relu": nn.ReLU, "tanh": nn.Tanh}[args.activation]
+    layers = []
+    for d_in in (in_dim, args.width):
+        layers += [layer_init(nn.Linear(d_in, args.width), math.sqrt(2)), activation()]
+    layers.append(layer_init(nn.Linear(args.width, out_dim), out_gain))
+    return nn.Sequential(*layers)
+
+
+class Agent(nn.Module):
+    """Separate actor and critic; a categorical policy over the actor's logits."""
+
+    def __init__(self, obs_dim: int, num_actions: int, args: Args):
+        super().__init__()
+        self.critic = mlp(obs_dim, 1, 1.0, args)
+        self.actor = mlp(obs_dim, num_actions, 0.01, args)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample an action; also return the logits it was drawn from."""
+        logits = self.actor(obs)
+        return torch.multinomial(F.softmax(logits, dim=-1), 1).squeeze(-1), logits
+
+    def log_prob_entropy(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        log_probs = F.log_softmax(self.actor(obs), dim=-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1)
+        return log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1), entropy
+
+
+def categorical_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """log softmax(logits)[action]."""
+    return F.log_softmax(logits, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+
+def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
+    """RMSprop, as in A3C, with torch's smoothing constant alpha = 0.99, or Adam without weight decay; foreach: one
+    kernel per operation for all parameters instead of one per parameter, which matters at 5 steps an update."""
+    if args.optimizer == "adam":
+        return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, foreach=True)
+    return torch.optim.RMSprop(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, alpha=0.99, foreach=True)
+
+
+# ---------------------------------------------------------------- loss and advantages
+
+
+def a3c_loss(
+    logprob: torch.Tensor,
+    entropy: torch.Tensor,
+    value: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    args: Args,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-mean(A log pi) + vf_coef * 0.5 mean((V - R)^2) - ent_coef * entropy.
+
+    The policy gradient with the plain advantage: no probability ratio, no clipping, no advantage
+    normalisation. VSOP's loss is this one with relu(A) in place of A.
+    """
+    pg_loss = -(advantages * logprob).mean()
+    v_loss = 0.5 * (value - returns).square().mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    return loss, pg_loss, v_loss, entropy_loss
+
+
+def gae(
+    rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray, dones: np.ndarray, gamma: float, lam: float
+) -> np.ndarray:
+    """Generalised advantage estimates, arrays shaped [num_steps, num_envs].
+
+    next_values[t] is the value of the state reached by step t, already 0 where it is terminal;
+    dones[t] marks the end of an episode at step t, which cuts the lambda-return there.
+    """
+    advantages = np.zeros_like(rewards)
+    last = np.zeros_like(rewards[0])
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages
+
+
+# ---------------------------------------------------------------- rollout and update
+
+
+@dataclass
+class Batch:
+    """One rollout, shaped [num_steps, num_envs, ...], and the values and advantages computed from it."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor  # under the policy each action was sampled from
+    rewards: np.ndarray
+    dones: np.ndarray  # the episode ended at this step (terminated or truncated)
+    terminated: np.ndarray
+    next_obs: torch.Tensor  # the observation after the last step
+    final_obs: list[tuple[int, int, np.ndarray]]  # (step, env, final observation) of bootstrapped truncations
+    values: np.ndarray | None = None  # V(obs), set with the advantages by rollout_and_advantages
+    advantages: np.ndarray | None = None
+
+    @property
+    def returns(self) -> np.ndarray:
+        """The lambda-returns, the critic's regression targets."""
+        return self.advantages + self.values
+
+
+def collect_rollout(
+    agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
+) -> tuple[Batch, np.ndarray]:
+    """Run num_steps steps in every env with actions sampled from the agent's policy."""
+    T, E = args.num_steps, args.num_envs
+    obs = np.empty((T,) + next_obs.shape, dtype=np.float32)
+    actions, logits = [], []
+    rewards, dones, terminated = np.zeros((T, E)), np.zeros((T, E)), np.zeros((T, E))
+    final_obs = []
+    for step in range(T):
+        obs[step] = next_obs  # a copy: envs reuse their buffer
+        action, logit = agent.act(torch.from_numpy(obs[step]).to(device))
+        actions.append(action)
+        logits.append(logit)
+        next_obs, rewards[step], term, trunc, infos = envs.step(action.cpu().numpy())
+        dones[step], terminated[step] = term | trunc, term
+        if args.bootstrap_truncated:
+            final_obs += [(step, e, infos["final_obs"][e]) for e in np.flatnonzero(trunc & ~term)]
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            episode = infos["final_info"]["episode"]
+            for e in np.flatnonzero(infos["final_info"]["_episode"]):
+                on_episode(step, float(episode["r"][e]), int(episode["l"][e]))
+    obs, actions = torch.from_numpy(obs).to(device), torch.stack(actions)
+    # log-probabilities under the policy each action was sampled from, computed once for the whole rollout
+    logprobs = categorical_log_prob(torch.stack(logits), actions)
+    next_obs_t = torch.tensor(next_obs, dtype=torch.float32, device=device)
+    return Batch(obs, actions, logprobs, rewards, dones, terminated, next_obs_t, final_obs), next_obs
+
+
+def values_for_gae(batch: Batch, value_fn) -> tuple[np.ndarray, np.ndarray]:
+    """Values of every state in the batch and of the state after each step (0 where that state is terminal).
+
+    value_fn maps a tensor of observations to their values; it sees every state of the batch in one call.
+    """
+    T, E = batch.rewards.shape
+    rows = [batch.obs.reshape(T * E, -1), batch.next_obs]
+    if batch.final_obs:
+        rows.append(
+            torch.as_tensor(np.stack([o for _, _, o in batch.final_obs]), dtype=torch.float32, device=batch.obs.device)
+        )
+    v = value_fn(torch.cat(rows)).cpu().numpy()
+    values = v[: T * E].reshape(T, E)
+    next_values = np.concatenate([values[1:], v[None, T * E : T * E + E]])
+    next_values[batch.dones == 1] = 0.0
+    for i, (step, env, _) in enumerate(batch.final_obs):
+        next_values[step, env] = v[T * E + E + i]
+    return values, next_values
+
+
+def rollout_and_advantages(
+    agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
+) -> tuple[Batch, np.ndarray]:
+    """Collect a rollout and its GAE advantages; returns the batch and the next observation."""
+    with torch.inference_mode():
+        batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
+        batch.values, next_values = values_for_gae(batch, agent.get_value)
+    batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
+    return batch, next_obs
+
+
+def minibatch_loss(
+    agent: Agent, obs: torch.Tensor, actions: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor, args: Args
+) -> tuple[torch.Tensor, ...]:
+    """a3c_loss of one minibatch, and the log-probabilities; the part of the update that --compile compiles."""
+    logprob, entropy = agent.log_prob_entropy(obs, actions)
+    value = agent.get_value(obs)
+    return *a3c_loss(logprob, entropy, value, advantages, returns, args), logprob
+
+
+def compile_loss(args: Args, device: torch.device):
+    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
+    if not args.compile:
+        return minibatch_loss
+    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
+    if device.type == "cpu" and shutil.which(compiler) is None:
+        print(
+            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+            "(install it, or pass --no-compile)",
+            file=sys.stderr,
+        )
+        return minibatch_loss
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    torch._inductor.config.fallback_random = True
+    compiled = torch.compile(minibatch_loss, dynamic=False)
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        try:
+            return compiled(*inputs)
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            print(
+                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
+            compiled = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
+
+
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
+
+
+def update(
+    agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
+) -> dict[str, torch.Tensor]:
+    """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
+
+    loss_fn is minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
+    """
+    agent.train()
+    device = batch.obs.device
+    obs = batch.obs.reshape(-1, batch.obs.shape[-1])
+    actions = batch.actions.reshape(-1)
+    advantages = torch.as_tensor(batch.advantages.reshape(-1), dtype=torch.float32, device=device)
+    returns = torch.as_tensor(batch.returns.reshape(-1), dtype=torch.float32, device=device)
+    old_logprobs = batch.logprobs.reshape(-1)
+    batch_size = obs.shape[0]
+    minibatch_size = batch_size // args.num_minibatches
+    params = list(agent.parameters())
+    losses, grad_norms = [], []  # of every minibatch, for check_finite
+    for _ in range(args.update_epochs):
+        # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
+        perm = torch.randperm(batch_size, device=device)
+        shuffled = [t[perm] for t in (obs, actions, advantages, returns, old_logprobs)]
+        for start in range(0, batch_size, minibatch_size):
+            mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
+                t[start : start + minibatch_size] for t in shuffled
+            )
+            loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(
+                agent, mb_obs, mb_actions, mb_advantages, mb_returns, args
+            )
+            for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+                p.grad = None
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+            losses.append(loss.detach())
+            grad_norms.append(grad_norm)
+            optimizer.step()
+    check_finite(losses, grad_norms, iteration)
+    with torch.no_grad():
+        logratio = logprob - mb_old_logprobs
+        approx_kl = ((logratio.exp() - 1) - logratio).mean()
+    return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy_loss, "approx_kl": approx_kl}
+
+
+def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
+    """What is logged as histograms/: the advantages."""
+    return {"advantages": batch.advantages}
+
+
+# ---------------------------------------------------------------- asynchronous workers (--num-workers N > 1)
+
+
+def train_asynchronously(
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    envs: gym.vector.VectorEnv,
+    args: Args,
+    run_dir: Path,
+    checkpoint: dict | None,
+    num_iterations: int,
+    lr_at,
+    writer: SummaryWriter,
+    progress: "Progress",
+    stop: "StopRequest",
+    video_dir: str | None,
+) -> int:
+    """Train with num_workers asynchronous workers (async_worker) on agent and optimizer, moved to shared memory.
+
+    The workers claim the iterations 1, 2, ..., num_iterations one at a time from a shared counter, the only
+    thing they synchronise on. This process logs what they report (episodes at the global step at which they
+    ended, the losses of the iterations that end a log_every interval), checks the shared parameters at those
+    points, writes checkpoints of the shared state every checkpoint_every steps and tells the workers to stop
+    after a signal. Returns the exit code, as main does.
+    """
+    # fork is unsafe in a process with threads (tensorboard's writer); a fork server is a fresh process that forks
+    # the workers, each with this script and torch's optimisers (torch._dynamo) already imported, in a fraction
+    # of the seconds it would take each of them to import these (spawn, where there is no fork server)
+    forkserver = "forkserver" in multiprocessing.get_all_start_methods()
+    ctx = torch.multiprocessing.get_context("forkserver" if forkserver else "spawn")
+    if forkserver:
+        ctx.set_forkserver_preload(["__main__", "torch._dynamo"])
+    agent.share_memory()
+    share_optimizer_state(optimizer)
+    start = checkpoint["iteration"] if checkpoint is not None else 0
+    claimed, finished = ctx.Value("q", start), ctx.Value("q", start)  # iterations started, iterations done
+    messages, halt = ctx.Queue(), ctx.Event()
+    batch_size = args.num_envs * args.num_steps
+    saved_stats = checkpoint["env_statistics"] if checkpoint is not None else env_statistics(envs, args)
+    envs.close()  # the workers step envs of their own
+    worker_stats = [worker_statistics(saved_stats, w, args.num_envs) for w in range(args.num_workers)]
+    shared_state = [optimizer.state[p] for p in agent.parameters()]
+    workers = [
+        ctx.Process(
+            target=async_worker,
+            args=(w, agent, shared_state, claimed, finished, messages, halt, args, num_iterations, lr_at)
+            + (worker_stats[w], video_dir if w == 0 else None),
+        )
+        for w in range(args.num_workers)
+    ]
+    progress.print(f"{args.num_workers} asynchronous workers (Hogwild) on the CPU")
+    checkpoint_path = run_dir / "checkpoint.pt"
+    global_step = start * batch_size
+    last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, start))
+    running, iterations_of, failure = set(range(args.num_workers)), [0] * args.num_workers, None
+    for worker in workers:
+        worker.start()
+    try:
+        while running:
+            if stop.requested:
+                halt.set()
+            try:
+                kind, worker, *message = messages.get(timeout=0.1)
+            except queue.Empty:
+                dead = [w for w in running if not workers[w].is_alive()]
+                if dead:
+                    raise RuntimeError(f"worker {dead[0]} died (exit code {workers[dead[0]].exitcode})") from None
+                continue
+            if kind == "episode":
+                episode_step, episodic_return, length = message
+                progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+                writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+                writer.add_scalar("charts/episodic_length", length, episode_step)
+                progress.episode(episodic_return)
+            elif kind == "losses":
+                iteration, lr, stats, explained, histograms = message
+                step = iteration * batch_size
+                sps = progress.iteration(iteration, step, show=True)
+                if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                    raise Diverged(f"non-finite parameters after iteration {iteration}")
+                last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), step, iteration))
+                writer.add_scalar("charts/learning_rate", lr, step)
+                for name, value in stats.items():
+                    writer.add_scalar(f"losses/{name}", value, step)
+                writer.add_scalar("losses/explained_variance", explained, step)
+                for name, values in histograms.items():
+                    writer.add_histogram(f"histograms/{name}", values, step)
+                if sps is not None:
+                    writer.add_scalar("charts/SPS", sps, step)
+            elif kind == "statistics":
+                worker_stats[worker] = message[0]
+            elif kind == "done":
+                running.discard(worker)
+                iterations_of[worker], worker_stats[worker] = message
+            else:  # "diverged" or "failed": the others finish their iteration and stop
+                running.discard(worker)
+                failure = failure or (Diverged if kind == "diverged" else RuntimeError)(message[0])
+                halt.set()
+            previous, global_step = global_step, finished.value * batch_size
+            if reached(args.checkpoint_every, global_step, global_step - previous) and running:
+                if args.anneal_lr:  # the learning rate a resumed schedule goes on from
+                    optimizer.param_groups[0]["lr"] = lr_at(finished.value)
+                save_checkpoint(
+                    checkpoint_path,
+                    agent,
+                    optimizer,
+                    merged_statistics(worker_stats),
+                    args,
+                    global_step,
+                    finished.value,
+                )
+        if failure is not None:
+            raise failure
+        done = finished.value
+        global_step, env_stats = done * batch_size, merged_statistics(worker_stats)
+        progress.print(
+            f"the workers ran {' + '.join(map(str, iterations_of))} = {sum(iterations_of)} iterations of "
+            f"{batch_size} steps"
+        )
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = lr_at(done)
+        if done < num_iterations or args.checkpoint_every:
+            save_checkpoint(checkpoint_path, agent, optimizer, env_stats, args, global_step, done)
+        if done < num_iterations:
+            progress.print(
+                f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                f"continue with --resume {run_dir}"
+            )
+            return EXIT_STOPPED
+    except Diverged as e:
+        end_workers(workers)
+        agent.load_state_dict(last_finite[0])
+        optimizer.load_state_dict(last_finite[1])
+        stats = merged_statistics(worker_stats)
+        save_checkpoint(checkpoint_path, agent, optimizer, stats, args, last_finite[2], last_finite[3])
+        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
+    finally:
+        end_workers(workers)
+        progress.close()
+        writer.close()
+    save_and_evaluate(agent, args, run_dir.name, run_dir, env_stats, torch.device("cpu"), global_step)
+    return 0
+
+
+def async_worker(
+    worker: int,
+    agent: Agent,
+    shared_state: list[dict],
+    claimed,
+    finished,
+    messages,
+    halt,
+    args: Args,
+    num_iterations: int,
+    lr_at,
+    env_stats: dict,
+    video_dir: str | None,
+) -> None:
+    """One asynchronous worker, a process of its own: until the budget is spent or halt is set, it claims the next
+    iteration, runs it on the shared agent with its own envs and applies the update, lock-free, to the shared
+    parameters with the shared optimiser statistics (Hogwild: the parameters it reads may change under it).
+
+    It sends train_asynchronously its episodes, the losses of the iterations that end a log_every interval, its
+    envs' normalisation statistics once per checkpoint_every interval and when it stops, or its error.
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the main process takes the signals and sets halt
+        signal.signal(sig, signal.SIG_IGN)
+    parent = os.getppid()
+    # a random stream of its own, different for every worker and for every resumption of the run
+    seeds = np.random.SeedSequence([args.seed, worker, claimed.value]).generate_state(4)
+    random.seed(int(seeds[0]))
+    np.random.seed(seeds[1])
+    torch.manual_seed(int(seeds[2]))
+    torch.set_num_threads(args.torch_threads)
+    device, batch_size = torch.device("cpu"), args.num_envs * args.num_steps
+    envs = make_envs(args, args.num_envs, video_dir)
+    set_env_statistics(envs, env_stats)
+    optimizer = make_optimizer(agent, args)
+    for p, state in zip(agent.parameters(), shared_state):  # the shared statistics, not fresh ones
+        optimizer.state[p] = state
+    loss_fn = compile_loss(args, device)
+    iteration, iterations_run = claimed.value, 0
+
+    def on_episode(step: int, episodic_return: float, length: int) -> None:
+        messages.put(
+            ("episode", worker, (iteration - 1) * batch_size + (step + 1) * args.num_envs, episodic_return, length)
+        )
+
+    next_obs, _ = envs.reset(seed=int(seeds[3]))
+    try:
+        while os.getppid() == parent:  # an orphan stops
+            previous = iteration
+            with claimed.get_lock():
+                if halt.is_set() or claimed.value >= num_iterations:
+                    break
+                claimed.value += 1
+                iteration = claimed.value
+            if args.anneal_lr:
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_at(iteration)
+            batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device, on_episode)
+            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+            with finished.get_lock():
+                finished.value += 1
+            iterations_run += 1
+            global_step = iteration * batch_size
+            if iteration == num_iterations or reached(args.log_every, global_step, batch_size):
+                losses = {name: value.item() for name, value in stats.items()}
+                report = (iteration, optimizer.param_groups[0]["lr"], losses, explained_variance(batch))
+                messages.put(("losses", worker, *report, advantage_histograms(batch)))
+            # a checkpoint is due between this worker's previous iteration and this one
+            if reached(args.checkpoint_every, global_step, (iteration - previous) * batch_size):
+                messages.put(("statistics", worker, env_statistics(envs, args)))
+        messages.put(("done", worker, iterations_run, env_statistics(envs, args)))
+    except Diverged as e:
+        messages.put(("diverged", worker, str(e)))
+    except Exception:
+        messages.put(("failed", worker, f"worker {worker} failed:\n{traceback.format_exc()}"))
+    finally:
+        envs.close()
+
+
+def share_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
+    """Move the optimiser's statistics to shared memory, creating them first as its first step would (RMSprop: no
+    momentum, not centred; Adam: not AMSGrad): torch creates them lazily, in the memory of the process that takes
+    the first step."""
+    moments = ["square_avg"] if isinstance(optimizer, torch.optim.RMSprop) else ["exp_avg", "exp_avg_sq"]
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            state = optimizer.state[p]
+            if not state:
+                state["step"] = torch.zeros(())
+                for name in moments:
+                    state[name] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            for value in state.values():
+                value.share_memory_()
+
+
+def worker_statistics(env_stats: dict, worker: int, num_envs: int) -> dict:
+    """The normalisation statistics of one worker's envs in those of all workers' envs (merged_statistics), or
+    all of them where they are fewer, e.g. those of a synchronous run: set_env_statistics then starts every env
+    from the first."""
+    lo, hi = worker * num_envs, (worker + 1) * num_envs
+    return {name: values[lo:hi] if len(values) >= hi else values for name, values in env_stats.items()}
+
+
+def merged_statistics(worker_stats: list[dict]) -> dict:
+    """The normalisation statistics of every env of every worker, worker by worker, as a checkpoint keeps them."""
+    return {name: [v for stats in worker_stats for v in stats[name]] for name in worker_stats[0]}
+
+
+def end_workers(workers: list) -> None:
+    """Kill the workers still running (they ignore SIGTERM, which is for the main process) and wait for them."""
+    for worker in workers:
+        if worker.is_alive():
+            worker.kill()
+        if worker.pid is not None:
+            worker.join()
+
+
+# ---------------------------------------------------------------- main
+
+
+def main(args: Args) -> int:
+    """Train, or with --eval-only evaluate; returns the exit code: 0 when the run has finished, EXIT_STOPPED
+    when a signal stopped it early (its checkpoint resumes it)."""
+    validate_args(args)
+    if args.resume is not None:
+        checkpoint_path, checkpoint = load_checkpoint(args.resume)
+        run_dir = checkpoint_path.parent
+    else:
+        checkpoint, run_dir = None, Path("runs", new_run_name(args))
+    run_name = run_dir.name
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = select_device(args)
+    if args.num_workers > 1:  # the workers share the model in CPU memory
+        device = torch.device("cpu")
+    video_dir = None
+    if args.capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
+        warn_if_software_rendering()
+        if not args.eval_only:
+            video_dir = new_video_dir(run_name, "train", checkpoint["global_step"] if checkpoint else 0)
+    envs = make_envs(args, args.num_envs, video_dir)
+    agent = Agent(int(np.prod(envs.single_observation_space.shape)), int(envs.single_action_space.n), args).to(device)
+    optimizer = make_optimizer(agent, args)
+    loss_fn = compile_loss(args, device)
+    global_step, start_iteration = 0, 1
+    if checkpoint is not None:
+        if not args.eval_only and "optimizer" not in checkpoint:
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
+        try:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+        except (RuntimeError, ValueError):
+            envs.close()
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments "
+                f"({network_mismatch(args, checkpoint['args'])})"
+            ) from None
+        global_step = checkpoint["global_step"]
+        if args.eval_only:
+            envs.close()
+            policy = Policy(agent, args, checkpoint["env_statistics"], device)
+            run_evaluation(policy, args, run_name, run_dir, global_step)
+            return 0
+        start_iteration = checkpoint["iteration"] + 1
+        if start_iteration > num_iterations:
+            envs.close()
+            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
+            return 0
+    print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
+    if video_dir is not None:
+        print(f"recording episodes of training env 0 to {video_dir}/")
+    lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
+
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=dataclasses.asdict(args),
+            name=run_name,
+            id=run_name,
+            resume="allow",
+            save_code=True,
+        )
+    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
+    checkpoint_path = run_dir / "checkpoint.pt"
+    stop = StopRequest(checkpoint_path)
+    progress = Progress(args, num_iterations, global_step)
+    if args.num_workers > 1:
+        return train_asynchronously(
+            agent, optimizer, envs, args, run_dir, checkpoint, num_iterations, lr_at, writer, progress, stop, video_dir
+        )
+
+    def on_episode(step: int, episodic_return: float, length: int) -> None:
+        episode_step = global_step + (step + 1) * args.num_envs
+        progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+        writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+        writer.add_scalar("charts/episodic_length", length, episode_step)
+        progress.episode(episodic_return)
+
+    next_obs, _ = envs.reset(seed=args.seed + start_iteration - 1)
+    # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
+    last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, start_iteration - 1))
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            if args.anneal_lr:
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_at(iteration)
+            batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device, on_episode)
+            global_step += batch_size
+            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+
+            stopping = stop.requested and iteration < num_iterations
+            # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
+            # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
+            paced = stopping or iteration == num_iterations or reached(args.log_every, global_step, batch_size)
+            sps = progress.iteration(iteration, global_step, show=paced)
+            if paced:
+                if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                    raise Diverged(f"non-finite parameters at iteration {iteration}")
+                last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, iteration))
+                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+                for name, value in stats.items():
+                    writer.add_scalar(f"losses/{name}", value.item(), global_step)
+                writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
+                for name, values in advantage_histograms(batch).items():
+                    writer.add_histogram(f"histograms/{name}", values, global_step)
+                if sps is not None:
+                    writer.add_scalar("charts/SPS", sps, global_step)
+
+            if stopping or (
+                args.checkpoint_every
+                and (iteration == num_iterations or reached(args.checkpoint_every, global_step, batch_size))
+            ):
+                save_checkpoint(
+                    checkpoint_path, agent, optimizer, env_statistics(envs, args), args, global_step, iteration
+                )
+            if stopping:
+                progress.print(
+                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                    f"continue with --resume {run_dir}"
+                )
+                return EXIT_STOPPED
+        env_stats = env_statistics(envs, args)
+    except Diverged as e:
+        agent.load_state_dict(last_finite[0])
+        optimizer.load_state_dict(last_finite[1])
+        save_checkpoint(
+            checkpoint_path, agent, optimizer, env_statistics(envs, args), args, last_finite[2], last_finite[3]
+        )
+        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
+    finally:
+        progress.close()
+        writer.close()
+        envs.close()
+    save_and_evaluate(agent, args, run_name, run_dir, env_stats, device, global_step)
+    return 0
+
+
+# ==================================================================================================
+# Plumbing: configuration, validation, environments, checkpoints, signals, progress, evaluation.
+# The same in every script of the family (tests/test_script_family.py keeps it so).
+# ==================================================================================================
+
+
+# ---------------------------------------------------------------- errors
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line and exit code 2, before any training."""
+
+
+class Diverged(Exception):
+    """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
+
+
+# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
+# try again later); a finished run exits 0, so a grid runner knows which runs to resume
+EXIT_STOPPED = 75
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def load_config(path: str) -> dict:
+    """Read a TOML file of Args fields, checking every key and the type of every value."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    fields = {f.name: f for f in dataclasses.fields(Args)}
+    hints = typing.get_type_hints(Args)
+    for key, value in values.items():
+        if key not in fields or key == "config":
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
+        if not _has_type(value, hints[key]):
+            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
+        if hints[key] is float:  # TOML writes 2048 for 2048.0
+            values[key] = float(value)
+    return values
+
+
+def _has_type(value, hint) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return value in typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _type_name(hint) -> str:
+    if typing.get_origin(hint) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
+
+
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "capture_video")
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
+
+    A new run with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes.
+    """
+    args = tyro.cli(Args, args=argv)
+    defaults = Args()
+    if args.resume is not None:
+        saved = load_checkpoint(args.resume)[1]["args"]
+        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
+        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
+    elif args.config is not None:
+        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
+    if args.config is not None:
+        defaults = dataclasses.replace(defaults, **load_config(args.config))
+    if args.eval_only:
+        defaults = dataclasses.replace(defaults, eval_episodes=10)
+    if defaults != Args():
+        args = tyro.cli(Args, args=argv, default=defaults)
+    if args.resume is not None and not args.eval_only:
+        dropped = [
+            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
+            for k, v in saved.items()
+            if k in ("eval_episodes", "capture_video") and v and v != getattr(args, k)
+        ]
+        if dropped:
+            print(
+                f"note: the run was started with {' '.join(dropped)}, which --resume does not carry over "
+                "(a setting of each invocation); give it again to keep it",
+                file=sys.stderr,
+            )
+    return args
+
+
+def validate_args(args: Args) -> None:
+    """Reject settings that cannot train, before anything is built."""
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "width",
+        "torch_threads",
+    ):
+        if getattr(args, name) <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate", "max_grad_norm", "adam_eps"):
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.log_every <= 0:
+        raise UsageError(f"--log-every must be positive, got {args.log_every}")
+    if args.checkpoint_every < 0 or args.eval_episodes < 0:
+        raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise UsageError(
+            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
+        )
+    if args.total_timesteps < batch_size:
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
+        )
+    if args.eval_only and args.resume is None:
+        raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
+    validate_algorithm_args(args)
+    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
+    if ":" not in args.env_id and env_id not in gym.registry:
+        # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
+        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if trainable(c)][:3]
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
+
+
+# ---------------------------------------------------------------- environments
+
+
+def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
+    """A thunk building one env; the wrappers live inside each env so that every env keeps its own statistics.
+
+    Episode statistics sit beneath the normalisation, so logged returns are the environment's raw returns.
+    Evaluation envs record every evaluation episode (training envs: env 0, at gymnasium's capped-cubic
+    schedule) and do not scale rewards.
+    """
+
+    def thunk():
+        if multiprocessing.parent_process() is not None:
+            # an AsyncVectorEnv worker: leave Ctrl-C and SIGTERM to the main process, which stops the run
+            # at the end of the iteration and then closes the workers
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
+            quiet_library_notices()
+        env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
+        if len(env.observation_space.shape or ()) != 1:  # a Dict or a many-dimensional Box
+            env = gym.wrappers.FlattenObservation(env)
+        env = gym.wrappers.RecordEpisodeStatistics(env)
+        if video_dir and idx == 0:
+            record = (lambda episode: episode < args.eval_episodes) if evaluation else None  # None: capped cubic
+            env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=record)
+        if args.norm_obs:
+            env = gym.wrappers.NormalizeObservation(env)
+            env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)
+        if args.norm_reward and not evaluation:
+            env = gym.wrappers.NormalizeReward(env, gamma=args.gamma)
+            env = gym.wrappers.TransformReward(env, lambda reward: np.clip(reward, -10, 10))
+        return env
+
+    return thunk
+
+
+def make_envs(
+    args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False
+) -> gym.vector.VectorEnv:
+    """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
+    spaces = env_spaces(args.env_id)
+    if isinstance(spaces[1], gym.spaces.Box):
+        raise UsageError(
+            f"{args.env_id} has a Box action space; {SCRIPT} needs a Discrete one "
+            f"(for Box actions: {SCRIPT.replace('_discrete', '_continuous')}.py)"
+        )
+    if not isinstance(spaces[1], gym.spaces.Discrete) or spaces[1].start != 0:
+        raise UsageError(f"{args.env_id} has a {spaces[1]} action space; {SCRIPT} needs a Discrete one from 0")
+    leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
+    if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
+        raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
+    if video_dir:
+        check_rendering(args.env_id)
+    thunks = [make_env(args.env_id, i, args, video_dir, evaluation) for i in range(num_envs)]
+    vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
+    # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
+    return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
+
+
+def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
+    """The observation and action spaces of env_id, read from an env made for it and closed."""
+    quiet_library_notices()
+    try:
+        probe = gym.make(env_id)
+    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
+        raise UsageError(f"cannot make environment {env_id!r}: {type(e).__name__}: {e}") from None
+    spaces = probe.observation_space, probe.action_space
+    probe.close()
+    return spaces
+
+
+def trainable(env_id: str) -> bool:
+    """Whether env_id can be made here and has the Discrete action space of these scripts."""
+    try:
+        return isinstance(env_spaces(env_id)[1], gym.spaces.Discrete)
+    except UsageError:
+        return False
+
+
+def network_mismatch(args: Args, saved: dict) -> str:
+    """What differs between a run's saved arguments and these, for the error of a network that does not load."""
+    if saved["env_id"] != args.env_id:
+        sizes = {}
+        for env_id in (saved["env_id"], args.env_id):
+            obs_space, action_space = env_spaces(env_id)
+            sizes[env_id] = f"observations {gym.spaces.flatdim(obs_space)}, actions {gym.spaces.flatdim(action_space)}"
+        return f"the run's {saved['env_id']} has {sizes[saved['env_id']]}; {args.env_id} has {sizes[args.env_id]}"
+    changed = [
+        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
+        for k, v in saved.items()
+        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
+    ]
+    return "changed: " + ", ".join(changed)
+
+
+def quiet_library_notices() -> None:
+    """Silence two notices that repeat for every env made and say nothing about the run: Gymnasium's "out of
+    date" notice for the v4 MuJoCo envs (the paper's versions) and MuJoCo's settotalmass notice (HalfCheetah)."""
+    warnings.filterwarnings("ignore", message=r".*The environment \S+ is out of date", category=DeprecationWarning)
+    if importlib.util.find_spec("mujoco") is None:
+        return
+    import mujoco
+
+    def on_warning(message: str) -> None:
+        if "settotalmass" not in message:
+            print(f"WARNING: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(on_warning)
+
+
+def warn_if_software_rendering() -> None:
+    if not torch.cuda.is_available():
+        print(
+            "warning: without a GPU, MuJoCo renders in software (about 0.1 s a frame); videos slow the run down",
+            file=sys.stderr,
+        )
+
+
+def check_rendering(env_id: str) -> None:
+    """Render one frame now, so that a missing renderer is an error before training, not after it."""
+    if importlib.util.find_spec("moviepy") is None:
+        raise UsageError("--capture-video needs moviepy: pip install moviepy")
+    # torch's optimisers load triton lazily; its LLVM must be loaded before Mesa's EGL loads its own LLVM,
+    # or the process crashes when the optimiser is built
+    import torch._dynamo  # noqa: F401
+
+    try:
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        env.render()
+        env.close()
+    except Exception as e:
+        raise UsageError(
+            f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+            f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+        ) from None
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def env_statistics(envs: gym.vector.VectorEnv, args: Args) -> dict:
+    """The running normalisation statistics of every env."""
+    stats = {}
+    if args.norm_obs:
+        stats["obs_rms"] = list(envs.get_attr("obs_rms"))
+    if args.norm_reward:
+        stats["return_rms"] = list(envs.get_attr("return_rms"))
+    return stats
+
+
+def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
+    for name, values in stats.items():
+        if len(values) == envs.num_envs:
+            envs.set_attr(name, values)
+        else:  # e.g. evaluation envs of another count: start every env from the first env's statistics
+            envs.set_attr(name, [values[0]] * envs.num_envs)
+
+
+def save_checkpoint(
+    path: Path,
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    env_stats: dict,
+    args: Args,
+    global_step: int,
+    iteration: int,
+) -> None:
+    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
+    statistics of every env (env_statistics)."""
+    state = {
+        "script": SCRIPT,
+        "args": dataclasses.asdict(args),
+        "agent": agent.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "env_statistics": env_stats,
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
+        },
+        "global_step": global_step,
+        "iteration": iteration,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def restore_checkpoint(
+    state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: gym.vector.VectorEnv
+) -> None:
+    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
+    agent.load_state_dict(state["agent"])
+    set_env_statistics(envs, state["env_statistics"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        random.setstate(state["rng"]["python"])
+        np.random.set_state(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if torch.cuda.is_initialized():  # the run uses a GPU
+            restore_cuda_rng(state["rng"])
+
+
+def restore_cuda_rng(rng: dict) -> None:
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
+    else:
+        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
+
+
+def seed_from_state(cpu_state: torch.Tensor) -> int:
+    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
+    CPU generator is left as it is."""
+    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
+
+
+def load_checkpoint(path: str) -> tuple[Path, dict]:
+    """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
+    p = Path(path)
+    if p.is_dir():
+        p = next((p / name for name in ("checkpoint.pt", "model.pt") if (p / name).exists()), p / "checkpoint.pt")
+    if not p.is_file():
+        raise UsageError(f"--resume {path}: no checkpoint found")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("script") != SCRIPT:
+        other = state.get("script") if isinstance(state, dict) else None
+        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    return p, state
+
+
+# ---------------------------------------------------------------- runs
+
+
+def select_device(args: Args) -> torch.device:
+    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
+    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
+    graph capture at every step) in a run that does not use it."""
+    if not args.cuda:
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        return torch.device("cpu")
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if "--cuda" in sys.argv:
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
+    return torch.device("cpu")
+
+
+def new_run_name(args: Args) -> str:
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder."""
+    stamp = int(time.time())
+    while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
+        stamp += 1
+    return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+
+
+def new_video_dir(run_name: str, kind: str, global_step: int) -> str:
+    """videos/{run_name}/{kind}-{global_step}, never an existing folder: a resumed run keeps its earlier videos."""
+    path, n = Path("videos", run_name, f"{kind}-{global_step}"), 1
+    while path.exists():
+        n += 1
+        path = Path("videos", run_name, f"{kind}-{global_step}-{n}")
+    return str(path)
+
+
+class StopRequest:
+    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
+
+    A second signal a second or more later stops at once; one sooner is the same request delivered twice
+    (a launcher such as `uv run` forwards the signal that the process group already received).
+    """
+
+    def __init__(self, checkpoint_path: Path):
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
+    def _handle(self, signum, frame):
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
+                file=sys.stderr,
+                flush=True,
+            )
+        elif time.monotonic() - self.requested_at > 1.0:
+            if self.checkpoint_path.exists():
+                raise KeyboardInterrupt(f"the last checkpoint written, {self.checkpoint_path}, is kept")
+            raise KeyboardInterrupt("no checkpoint had been written yet: there is nothing to resume")
+
+
+class Progress:
+    """A progress bar on a terminal, otherwise one plain line every log_every steps; also measures the SPS.
+
+    The SPS counts from the end of the first iteration of this invocation, which includes torch.compile's
+    compilation: it is the speed of training, not of start-up.
+    """
+
+    def __init__(self, args: Args, num_iterations: int, global_step: int):
+        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
+        self.returns = collections.deque(maxlen=20)
+        self.start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.announced = False  # the expected time has been printed
+        self.bar = None
+        if args.progress:
+            self.bar = tqdm(
+                total=self.total_steps,
+                initial=global_step,
+                unit="step",
+                dynamic_ncols=True,
+                file=sys.stdout,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
+            )
+
+    def print(self, message: str) -> None:
+        if self.bar is not None:
+            self.bar.write(message)
+        else:
+            print(message, flush=True)
+
+    def episode(self, episodic_return: float) -> None:
+        self.returns.append(episodic_return)
+
+    def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
+        """The end of an iteration, shown if show; returns the SPS so far if shown (None after the first iteration)."""
+        now, sps, eta = time.time(), None, "n/a"
+        if self.start is None:
+            self.start = (now, global_step)
+        elif show:
+            sps = int((global_step - self.start[1]) / (now - self.start[0]))
+            eta = str(datetime.timedelta(seconds=(self.total_steps - global_step) // max(sps, 1)))
+            if not self.announced and global_step < self.total_steps:
+                self.announced = True
+                self.print(f"{sps} SPS: about {eta} for the remaining {self.total_steps - global_step:,} steps")
+        if not show:
+            return None
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        if self.bar is not None:
+            self.bar.update(global_step - self.bar.n)
+            self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        else:
+            print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}",
+                flush=True,
+            )
+        return sps
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def reached(every: int, global_step: int, steps: int) -> bool:
+    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): logs and
+    checkpoints are paced in steps, whatever the number of steps an iteration takes."""
+    return every > 0 and global_step // every > (global_step - steps) // every
+
+
+def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
+    """One line before training: what runs, where its logs go, and how."""
+    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
+    batch_size = args.num_envs * args.num_steps
+    iterations = args.total_timesteps // batch_size
+    steps = f"{iterations * batch_size:,} steps"
+    if iterations * batch_size != args.total_timesteps:
+        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
+    print(
+        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
+        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
+        f"compile {'on' if compiled else 'off'}",
+        flush=True,
+    )
+    if checkpoint is not None:
+        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
+
+
+def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
+
+    A resumed run continues the line from the learning rate of its last iteration, so a larger
+    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
+    """
+    start_iteration, start_lr = 1, args.learning_rate
+    if checkpoint is not None and checkpoint["iteration"] > 0:
+        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
+    # a partial, not a lambda: it can be sent to another process
+    return functools.partial(linear_lr, start_lr, start_iteration, num_iterations)
+
+
+def linear_lr(start_lr: float, start_iteration: int, num_iterations: int, iteration: int) -> float:
+    """The line from start_lr at start_iteration to 0 just after num_iterations, at iteration."""
+    return start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
+
+
+def explained_variance(batch: Batch) -> float:
+    """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
+    var_returns = np.var(batch.returns)
+    return np.nan if var_returns == 0 else float(1 - np.var(batch.returns - batch.values) / var_returns)
+
+
+# ---------------------------------------------------------------- evaluation
+
+
+class Policy:
+    """A trained policy, for use in Python: numpy observations in (one, or a batch), numpy actions out.
+
+    Acts as the evaluation does: observations normalised with the run's statistics, frozen, and the network
+    in eval mode (no dropout); deterministic=True takes the most probable action, False samples one.
+    load_policy reads one from a run.
+    """
+
+    def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
+        self.agent, self.device = agent.eval(), device
+        self.obs_rms = env_stats["obs_rms"][0] if args.norm_obs else None  # env 0's, as every evaluation env
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        batch = obs.reshape(-1, obs.shape[-1])
+        if self.obs_rms is not None:  # what make_env's NormalizeObservation and clipping compute
+            batch = np.float32((batch - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)).clip(-10, 10)
+        with torch.inference_mode():
+            x = torch.as_tensor(batch, dtype=torch.float32, device=self.device)
+            action = self.agent.actor(x).argmax(-1) if deterministic else self.agent.act(x)[0]
+        return action.cpu().numpy().reshape(obs.shape[:-1])
+
+
+def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
+    refused with the error of the command line, as a UsageError)."""
+    _, state = load_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(Args)}
+    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
+    obs_space, action_space = env_spaces(args.env_id)
+    agent = Agent(gym.spaces.flatdim(obs_space), gym.spaces.flatdim(action_space), args).to(device)
+    agent.load_state_dict(state["agent"])
+    return Policy(agent, args, state["env_statistics"], torch.device(device))
+
+
+def evaluate(policy: Policy, args: Args, run_name: str, global_step: int) -> list[float]:
+    """Returns of eval_episodes deterministic episodes of policy, on an env of raw observations (the policy
+    normalises them)."""
+    video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
+    envs = make_envs(dataclasses.replace(args, async_envs=False, norm_obs=False), 1, video_dir, evaluation=True)
+    returns = []
+    obs, _ = envs.reset(seed=args.seed + 10_000)
+    while len(returns) < args.eval_episodes:
+        obs, _, _, _, infos = envs.step(policy(obs))
+        if "final_info" in infos and "episode" in infos["final_info"]:
+            returns.append(float(infos["final_info"]["episode"]["r"][0]))
+    envs.close()
+    if video_dir is not None:
+        print(f"videos of the evaluation episodes saved to {video_dir}/")
+    return returns
+
+
+def save_and_evaluate(
+    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
+) -> None:
+    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
+    if args.save_model:
+        torch.save(
+            {
+                "script": SCRIPT,
+                "args": dataclasses.asdict(args),
+                "agent": agent.state_dict(),
+                "env_statistics": env_stats,
+                "global_step": global_step,
+            },
+            run_dir / "model.pt",
+        )
+        print(f"model saved to {run_dir / 'model.pt'}")
+    if args.eval_episodes:
+        run_evaluation(Policy(agent, args, env_stats, device), args, run_name, run_dir, global_step)
+
+
+def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, global_step: int) -> None:
+    if not args.eval_episodes:
+        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
+    returns = evaluate(policy, args, run_name, global_step)
+    # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
+    with SummaryWriter(str(run_dir)) as writer:
+        for episodic_return in returns:
+            writer.add_scalar("eval/episodic_return", episodic_return, global_step)
+    print(
+        f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
+        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
+    )
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main(parse_args()))
+    except UsageError as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except Diverged as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(3)
+    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+        print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
+        sys.exit(130)
