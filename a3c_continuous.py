@@ -750,6 +750,13 @@ def main(args: Args) -> int:
         if not args.eval_only and "optimizer" not in checkpoint:
             envs.close()
             raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
+        saved_optimizer = checkpoint["args"].get("optimizer", "rmsprop")  # checkpoints from before the choice
+        if not args.eval_only and saved_optimizer != args.optimizer:
+            envs.close()
+            raise UsageError(
+                f"--resume {args.resume}: the run trains with --optimizer {saved_optimizer}, whose state does not "
+                f"carry over to --optimizer {args.optimizer}"
+            )
         try:
             restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
         except (RuntimeError, ValueError):

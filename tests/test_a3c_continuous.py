@@ -151,6 +151,10 @@ def test_synchronous_logs_and_checkpoints_are_paced_in_steps(tmp_path, capsys):
     assert [line.split(",")[0] for line in lines] == [f"iteration {i}/200" for i in (50, 100, 150, 200)]
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert (state["iteration"], state["global_step"]) == (200, 1000)
+    # RMSprop's statistics cannot go on as Adam's: a resume that changes the optimiser is refused, the run kept
+    with pytest.raises(a3c.UsageError, match="trains with --optimizer rmsprop, whose state does not carry over to"):
+        run_in_process(a3c, ["--resume", str(run_dir), "--optimizer", "adam", "--total-timesteps", "2000"], tmp_path)
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["global_step"] == 1000
 
 
 def workers_line(stdout: str) -> list[int]:
