@@ -48,9 +48,21 @@ Written to `--out` (an existing file there is only replaced with `--overwrite`):
   probability_of_improvement.png, .csv
                      with `--compare A B`: P(A > B), the chance that a run of
                      A beats a run of B on an env, averaged over the envs both
-                     have (also in aggregate.md).
+                     have (also in aggregate.md);
+  rank_scores.md     with `--rank-scores`: the rank scores of the paper's
+  rank_scores.csv    Table 9.  Per env, each pair of exp names is compared by a
+                     paired t-test (scipy.stats.ttest_rel, two-sided) on the
+                     final scores of the seeds both have, paired by seed number;
+                     p < `--rank-p` (default 0.1) is a difference.  An exp name's
+                     rank is 1 + the number of exp names significantly better
+                     than it: ties share a rank and the next rank skips (two tied
+                     at 1, then 3), the paper's "the proceeding score will be the
+                     last rank plus the number of additional methods".  A pair
+                     with fewer than 2 seeds in common is not tested (no
+                     difference), and the table says so.  Then each exp name's
+                     average rank over the envs it ran on.
 A short summary (per env the final score and AUC of each exp name, the IQM,
-P(A > B)) goes to stdout.  What makes numbers less than they look is warned
+P(A > B), the average ranks) goes to stdout.  What makes numbers less than they look is warned
 about on stderr and marked in the tables: a seed with fewer than `--last-n`
 episodes (its final score is the mean of all it has), a single seed (no CI:
 resampling one seed gives it back), runs of one env with different lengths.
@@ -505,6 +517,8 @@ def parse_args(argv: list[str]):
         help="CSV of random and reference scores (default: benchmark/reference_scores.csv)",
     )
     p.add_argument("--compare", nargs=2, metavar=("A", "B"), help="probability that exp A improves on exp B")
+    p.add_argument("--rank-scores", action="store_true", help="rank exp names per env by paired t-tests (Table 9)")
+    p.add_argument("--rank-p", type=float, default=0.1, help="p-value below which --rank-scores sees a difference")
     p.add_argument("--exp-names", nargs="+", help="only these exp names, in this order (default: all)")
     p.add_argument("--env-ids", nargs="+", help="only these env ids (default: all)")
     p.add_argument("--reps", type=int, default=10000, help="bootstrap resamples for the CIs")
@@ -521,6 +535,8 @@ def parse_args(argv: list[str]):
     for flag in ("last_n", "num_points", "smooth", "reps", "poi_reps"):
         if getattr(args, flag) < 1:
             raise UsageError(f"--{flag.replace('_', '-')} must be at least 1")
+    if not 0 < args.rank_p < 1:
+        raise UsageError("--rank-p must be between 0 and 1")
     if not args.reference.is_file():
         raise UsageError(f"reference score file not found: {args.reference}")
     if args.out.exists() and not args.out.is_dir():
@@ -769,6 +785,88 @@ def plot_improvement(pair: str, p: float, ci: tuple[float, float]):
     return ax
 
 
+def rank_env(per_exp: dict[str, dict[int, float]], p_value: float) -> tuple[dict[str, int], set[frozenset]]:
+    """Ranks of one env's exp names from their final scores by seed ({exp: {seed: score}}), and the pairs
+    not tested (fewer than 2 seeds in common).
+
+    An exp name's rank is 1 + the number of others whose paired t-test over the shared seeds gives
+    p < p_value with a higher mean."""
+    from scipy import stats
+
+    better: dict[str, int] = {x: 0 for x in per_exp}
+    untested: set[frozenset] = set()
+    names = list(per_exp)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            shared = sorted(set(per_exp[a]) & set(per_exp[b]))
+            if len(shared) < 2:
+                untested.add(frozenset((a, b)))
+                continue
+            xa = np.array([per_exp[a][s] for s in shared])
+            xb = np.array([per_exp[b][s] for s in shared])
+            diff = float(np.mean(xa - xb))
+            if diff == 0.0:  # equal means; also where every pair is equal, whose t-test is undefined
+                continue
+            if stats.ttest_rel(xa, xb).pvalue < p_value:
+                better[b if diff > 0 else a] += 1
+    return {x: 1 + n for x, n in better.items()}, untested
+
+
+def average_ranks(ranks: dict[str, dict[str, int]], exps: list[str]) -> dict[str, float]:
+    """{exp: mean rank over the envs ranking it}, from {env: {exp: rank}}."""
+    out = {}
+    for x in exps:
+        mine = [r[x] for r in ranks.values() if x in r]
+        if mine:
+            out[x] = float(np.mean(mine))
+    return out
+
+
+def write_rank_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: list[str], args) -> str:
+    """rank_scores.md and .csv; returns the summary line."""
+    ranks: dict[str, dict[str, int]] = {}
+    notes: list[str] = []
+    rows = []
+    for env, by_exp in scores.items():
+        per_exp = {x: {r.name.seed: float(f) for r, f in zip(s.runs, s.finals)} for x, s in by_exp.items()}
+        every = set().union(*per_exp.values())
+        for x, seeds in per_exp.items():
+            if len(per_exp) > 1 and set(seeds) != every:
+                missing = " ".join(str(s) for s in sorted(every - set(seeds)))
+                warn(f"{env} {x}: no seed {missing} of the other exp names; its t-tests use the seeds each pair shares")
+        ranks[env], untested = rank_env(per_exp, args.rank_p)
+        for pair in sorted(sorted(p) for p in untested):
+            notes.append(
+                f"{env}: {pair[0]} and {pair[1]} share fewer than 2 seeds; not tested, taken as no difference."
+            )
+        for x in exps:
+            if x in ranks[env]:
+                lacking = " ".join(sorted(y for p in untested if x in p for y in p if y != x))
+                rows.append([env, x, len(per_exp[x]), ranks[env][x], lacking])
+    average = average_ranks(ranks, exps)
+    rows += [["average", x, "", _num(average[x]), ""] for x in exps if x in average]
+    write_csv(out / "rank_scores.csv", ["env_id", "exp_name", "num_seeds", "rank", "untested_against"], rows)
+    envs = list(scores)
+    md_rows = [
+        [x]
+        + [str(ranks[e][x]) if x in ranks[e] else "-" for e in envs]
+        + [f"{average[x]:.2f}" if x in average else "-"]
+        for x in exps
+    ]
+    md = (
+        "# Rank scores\n\n"
+        f"Per env, a paired t-test (scipy.stats.ttest_rel) on the final scores (the mean return of the last"
+        f" {args.last_n} episodes) of each pair of exp names, over the seeds both have; p < {args.rank_p:g} is a"
+        " difference. Rank: 1 + the number of exp names significantly better (ties share a rank, the next skips);"
+        " lower is better. Average: over the envs an exp name ran on.\n\n"
+        + md_table(["exp"] + envs + ["average rank"], md_rows)
+        + ("\n" + "\n\n".join(notes) + "\n" if notes else "")
+    )
+    (out / "rank_scores.md").write_text(md)
+    shown = ", ".join(f"{x} {average[x]:.2f}" for x in exps if x in average)
+    return f"average rank (paired t-test, p < {args.rank_p:g}, over {plural(len(envs), 'env')}): {shown}"
+
+
 def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args) -> tuple[str, str]:
     """P(a > b) with its CI; returns the markdown and a one-line summary."""
     import matplotlib.pyplot as plt
@@ -863,6 +961,8 @@ def main(argv: list[str] | None = None) -> int:
     names += ["final_scores_per_seed.csv", "aggregate.md", "aggregate.csv", "aggregate.png"]
     if args.compare:
         names += ["probability_of_improvement.png", "probability_of_improvement.csv"]
+    if args.rank_scores:
+        names += ["rank_scores.md", "rank_scores.csv"]
     if not args.overwrite:
         refuse_overwrite([out / f"curves_{safe_filename(env)}.png" for env in envs] + [out / n for n in names])
     out.mkdir(parents=True, exist_ok=True)
@@ -878,6 +978,8 @@ def main(argv: list[str] | None = None) -> int:
         md += more
     (out / "aggregate.md").write_text(md)
     print_summary(scores, exps, aggregate, improvement)
+    if args.rank_scores:
+        print(write_rank_scores(out, scores, exps, args))
     print(f"wrote {plural(len(envs), 'learning-curve figure')} and the tables to {out}")
     return 0
 

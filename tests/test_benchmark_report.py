@@ -139,7 +139,7 @@ def report_out(fixture_runs: Path, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
     argv = [str(fixture_runs / "runs"), "--out", str(out), "--last-n", str(LAST_N), "--num-points", "11"]
     argv += ["--reference", str(fixture_runs / "refs.csv"), "--compare", "alpha", "beta"]
-    argv += ["--reps", str(REPS), "--poi-reps", str(POI_REPS)]
+    argv += ["--reps", str(REPS), "--poi-reps", str(POI_REPS), "--rank-scores"]
     rc, stdout, err = run_report(argv)
     return rc, out, err, argv, stdout
 
@@ -275,6 +275,7 @@ def test_summary_on_stdout(report_out):
     assert any(line.startswith("  alpha  final " + expect + "  AUC ") and "(3 seeds)" in line for line in lines)
     assert any(line.startswith("IQM of normalised final scores: alpha ") for line in lines)
     assert any(line.startswith("P(alpha > beta) = ") and line.endswith("over 3 envs") for line in lines)
+    assert lines[-2].startswith("average rank (paired t-test, p < 0.1, over 3 envs): alpha ")
     assert lines[-1].startswith("wrote 3 learning-curve figures and the tables to ")
 
 
@@ -464,3 +465,88 @@ def test_one_seed_is_marked_in_the_figures_and_step_counts_have_one_style(tmp_pa
     assert "Hopper-v4 (20,000 steps):" in stdout and "Walker2d-v4 (18,432 steps):" in stdout
     assert report.fmt_steps(20000) == "20k" and report.fmt_steps(20000, among=[18432]) == "20,000"
     assert report.fmt_steps(2_900_000, 3_000_000) == "2.9M-3M" and report.fmt_steps(3e6, among=[2e5]) == "3000k"
+
+
+def test_rank_env_ties_share_a_rank_and_the_next_skips():
+    seeds = [1, 2, 3, 4]
+    scores = {
+        "a": [10.0, 11.0, 12.0, 13.0],
+        "b": [10.1, 11.2, 11.9, 13.1],  # differs from a by noise: p = 0.32, a tie
+        "c": [5.0, 6.2, 6.9, 8.1],  # below a and b on every seed: both significantly better
+        "d": [0.0, 1.3, 1.8, 3.5],  # below the other three
+    }
+    per_exp = {x: dict(zip(seeds, v)) for x, v in scores.items()}
+    ranks, untested = report.rank_env(per_exp, 0.1)
+    assert ranks == {"a": 1, "b": 1, "c": 3, "d": 4}
+    assert untested == set()
+    # the threshold is a flag: at p < 0.5, b's edge over a (mean 11.575 against 11.5, p = 0.32) counts
+    assert scipy.stats.ttest_rel(scores["a"], scores["b"]).pvalue == pytest.approx(0.319, abs=1e-3)
+    assert report.rank_env(per_exp, 0.5)[0] == {"a": 2, "b": 1, "c": 3, "d": 4}
+
+
+def test_rank_env_pairs_by_seed_and_skips_pairs_without_two_shared_seeds():
+    # b's scores are a's shifted down by 1 with small noise, but listed from another seed order: pairing by
+    # seed number finds the difference, pairing by position would not.
+    a = {1: 1.0, 2: 5.0, 3: 9.0, 4: 13.0}
+    b = {4: 11.9, 3: 8.1, 2: 3.9, 1: 0.1}
+    lone = {7: 100.0}  # no seed shared with the others: no test, so no difference
+    ranks, untested = report.rank_env({"a": a, "b": b, "lone": lone}, 0.1)
+    assert ranks == {"a": 1, "b": 2, "lone": 1}
+    assert untested == {frozenset(("a", "lone")), frozenset(("b", "lone"))}
+    # equal scores on every seed: the t-test is undefined (nan), taken as no difference
+    assert report.rank_env({"a": a, "same": dict(a)}, 0.1) == ({"a": 1, "same": 1}, set())
+
+
+def test_average_ranks_over_the_envs_each_exp_ran_on():
+    ranks = {"e1": {"a": 1, "b": 1, "c": 3}, "e2": {"a": 2, "b": 1, "c": 2}, "e3": {"a": 1, "b": 3}}
+    assert report.average_ranks(ranks, ["a", "b", "c", "absent"]) == pytest.approx({"a": 4 / 3, "b": 5 / 3, "c": 2.5})
+
+
+def test_rank_scores_of_the_fixture_match_scipy(report_out):
+    _, out, _, _, _ = report_out
+    rows = {(r["env_id"], r["exp_name"]): r for r in read_csv(out / "rank_scores.csv")}
+    expected = {}
+    for env in ENVS + ["Nowhere-v0"]:
+        xa = [final(env, "alpha", s) for s in SEEDS]
+        xb = [final(env, "beta", s) for s in SEEDS]
+        significant = scipy.stats.ttest_rel(xa, xb).pvalue < 0.1
+        expected[env] = {"alpha": 1, "beta": 2 if significant and np.mean(xa) > np.mean(xb) else 1}
+        for exp in EXPS:
+            assert int(rows[(env, exp)]["rank"]) == expected[env][exp]
+            assert rows[(env, exp)]["num_seeds"] == "3"
+    for exp in EXPS:
+        assert float(rows[("average", exp)]["rank"]) == pytest.approx(np.mean([r[exp] for r in expected.values()]))
+    md = (out / "rank_scores.md").read_text()
+    assert "| exp | Hopper-v4 | Nowhere-v0 | Walker2d-v4 | average rank |" in md
+
+
+def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
+    runs = tmp_path / "runs"
+    k = np.arange(1, 11, dtype=np.float64)
+    for seed in (1, 2, 3):
+        write_run(runs, "CartPole-v1", "high", seed, 100.0 + k + seed * (seed - 2))
+        write_run(runs, "CartPole-v1", "low", seed, 10.0 + k + seed)
+    write_run(runs, "CartPole-v1", "mid", 1, 50.0 + k)  # one seed: nothing to pair it with
+    write_run(runs, "Acrobot-v1", "high", 1, -100.0 + k)
+    write_run(runs, "Acrobot-v1", "high", 2, -90.0 + k)
+    write_run(runs, "Acrobot-v1", "low", 1, -300.0 + k)
+    write_run(runs, "Acrobot-v1", "low", 2, -280.0 + k)
+    out = tmp_path / "out"
+    argv = [str(runs), "--out", str(out), "--last-n", "3", "--reps", "20", "--poi-reps", "20", "--rank-scores"]
+    rc, stdout, err = run_report(argv + ["--exp-names", "high", "mid", "low"])
+    assert rc == 0
+    assert "CartPole-v1 mid: no seed 2 3 of the other exp names;" in err
+    rows = {(r["env_id"], r["exp_name"]): r for r in read_csv(out / "rank_scores.csv")}
+    # CartPole: high beats low by 88, 88 and 90 (p = 6e-5); mid is tested against neither
+    assert [rows[("CartPole-v1", x)]["rank"] for x in ("high", "mid", "low")] == ["1", "1", "2"]
+    assert rows[("CartPole-v1", "mid")]["untested_against"] == "high low"
+    # Acrobot: two seeds, high ahead by 200 and 190 (p = 0.016)
+    assert [rows[("Acrobot-v1", x)]["rank"] for x in ("high", "low")] == ["1", "2"]
+    assert float(rows[("average", "low")]["rank"]) == 2.0 and float(rows[("average", "mid")]["rank"]) == 1.0
+    md = (out / "rank_scores.md").read_text()
+    assert "| mid | - | 1 | 1.00 |" in md
+    assert "CartPole-v1: high and mid share fewer than 2 seeds; not tested, taken as no difference." in md
+    assert "average rank (paired t-test, p < 0.1, over 2 envs): high 1.00, mid 1.00, low 2.00" in stdout
+    # the flag's bad value is one line
+    rc, _, err = run_report(argv + ["--overwrite", "--rank-p", "1.5"])
+    assert rc == 2 and err.strip().count("\n") == 0 and "--rank-p must be between 0 and 1" in err
