@@ -579,6 +579,71 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
     assert sum(c.startswith("# exported, would skip: ") for c in commands) == exported
 
 
+def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Path):
+    env = {**os.environ, "PYTHON": sys.executable, "SEEDS": "1 2 3"}
+    cmd = ["bash", str(ROOT / "benchmark" / "classic.sh"), "--dry-run", "--cwd", str(tmp_path), "--", "--num-envs", "2"]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    # one grid call per method and family, discrete envs first, in the one grid folder
+    assert result.stdout.count("6 runs in the grid") == 8
+    commands = [line for line in result.stdout.splitlines() if line.startswith(("(cd ", "# "))]
+    assert len(commands) == 4 * 4 * 3 and all(c.startswith(f"(cd {tmp_path} && ") for c in commands)
+    runs = []
+    for c in commands:
+        script = Path(c.split(" --env-id ")[0].split()[-1]).name
+        config = Path(c.split("--config ")[1].split()[0])
+        exp = c.split("--exp-name ")[1].split()[0]
+        runs.append((script, config.parent.name, config.name, exp, c.split("--env-id ")[1].split()[0]))
+        assert c.split("--seed ")[1].split()[0] in {"1", "2", "3"}
+        # the budget is the config's; flags after `--` come after the preset's own
+        assert c.endswith("--no-cuda --num-envs 2)")
+    families = {"CartPole-v1": "discrete", "Acrobot-v1": "discrete"}
+    families |= {"Pendulum-v1": "continuous", "MountainCarContinuous-v0": "continuous"}
+    for script, folder, config, exp, env_id in runs:
+        assert script == f"{exp}_{families[env_id]}.py" and (folder, config) == ("classic", f"{exp}.toml")
+    assert sorted(set(runs)) == sorted(
+        {
+            (f"{m}_{f}.py", "classic", f"{m}.toml", m, e)
+            for m in ("vsop", "ppo", "a3c", "dpo")
+            for e, f in families.items()
+        }
+    )
+    assert [r[4] for r in runs[:6]] == ["CartPole-v1", "Acrobot-v1"] * 3 and runs[0][3] == "vsop"
+    assert {r[4] for r in runs[:24]} == {"CartPole-v1", "Acrobot-v1"}
+    # every call skips what was exported to the committed results
+    assert result.stdout.count(" exported to benchmark/results/classic/runs, ") == 8
+    # ten seeds by default
+    del env["SEEDS"]
+    default = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+    assert default.returncode == 0 and default.stdout.count("20 runs in the grid") == 8
+
+
+@pytest.mark.parametrize(
+    ("codes", "calls", "expected"),
+    [
+        ("0 0 0 0 0 0 0 0", 8, 0),
+        ("0 75 0 1 0 0 0 0", 8, 1),  # failed runs outrank stopped ones, and the other grids still ran
+        ("75 0 0 0 0 0 0 0", 8, 75),
+        ("0 0 130 0 0 0 0 0", 3, 130),  # run.py stopped: the preset stops
+        ("0 2 0 0 0 0 0 0", 2, 2),  # bad input: the same
+    ],
+)
+def test_classic_preset_combines_the_exit_codes_of_its_grids(tmp_path: Path, codes: str, calls: int, expected: int):
+    # a stand-in for the interpreter that records each run.py call and exits with the next code of a list
+    fake = tmp_path / "python"
+    fake.write_text(
+        '#!/usr/bin/env bash\necho "$*" >> "$CALLS"\nn=$(wc -l < "$CALLS")\n'
+        'codes=($CODES)\nexit "${codes[$((n - 1))]}"\n'
+    )
+    fake.chmod(0o755)
+    env = {**os.environ, "PYTHON": str(fake), "CALLS": str(tmp_path / "calls"), "CODES": codes}
+    cmd = ["bash", str(ROOT / "benchmark" / "classic.sh")]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
+    assert result.returncode == expected, result.stderr
+    lines = (tmp_path / "calls").read_text().splitlines()
+    assert len(lines) == calls and all(line.startswith("benchmark/run.py --cwd grids/classic ") for line in lines)
+
+
 def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     """vsop_continuous.py itself: a grid stopped halfway and started again ends with every run at its full budget."""
     from benchmark import common, report
