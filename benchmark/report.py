@@ -57,7 +57,8 @@ Written to `--out` (an existing file there is only replaced with `--overwrite`):
                      rank is 1 + the number of exp names significantly better
                      than it: ties share a rank and the next rank skips (two tied
                      at 1, then 3), the paper's "the proceeding score will be the
-                     last rank plus the number of additional methods".  A pair
+                     last rank plus the number of additional methods" (the
+                     authors' notebooks hold the scores, not this ranking).  A pair
                      with fewer than 2 seeds in common is not tested (no
                      difference), and the table says so.  Then each exp name's
                      average rank over the envs it ran on.
