@@ -4,9 +4,10 @@
 # (the *_continuous.py scripts), each method with its configs/classic/{method}.toml (the paper's Table 7
 # and the authors' gymnax code, 5e5 steps), through benchmark/run.py: 4 x 4 x 10 = 160 runs by default.
 # The exp names are the configs' stems (vsop, ppo, a3c, dpo), the same in both families. run.py crosses
-# scripts x configs x env ids, so each method and family is a grid call of its own, all in one folder:
-# the discrete envs first, then the continuous ones, method after method, so that a grid stopped early
-# has every method on the envs it reached.
+# scripts x configs x env ids, so each seed, method and family is a grid call of its own, all in one
+# folder: seed after seed, and within a seed the discrete envs first, then the continuous ones, method
+# after method, so that a grid stopped early has every method on every env for the seeds it reached
+# (Table 9's paired t-tests pair the seeds).
 #
 # Usage (from anywhere; runs land in grids/classic/runs of the repository root unless --cwd says
 # otherwise; relative paths among the arguments are taken from the repository root):
@@ -50,28 +51,30 @@ for arg in "$@"; do
 done
 
 statuses=()
-for family in discrete continuous; do
-    if [[ $family == discrete ]]; then
-        env_ids=$DISCRETE_ENV_IDS
-    else
-        env_ids=$CONTINUOUS_ENV_IDS
-    fi
-    for method in $METHODS; do
-        status=0
-        # shellcheck disable=SC2086  # env_ids and SEEDS are word lists on purpose
-        $PYTHON benchmark/run.py \
-            --cwd grids/classic \
-            --skip-exported benchmark/results/classic/runs \
-            --scripts "${method}_${family}.py" \
-            --configs "configs/classic/${method}.toml" \
-            --env-ids $env_ids \
-            --seeds $SEEDS \
-            ${tool_args[@]+"${tool_args[@]}"} \
-            -- --no-cuda ${run_args[@]+"${run_args[@]}"} || status=$?
-        statuses+=("$status")
-        if [[ $status == 130 || $status == 2 ]]; then
-            exit "$status"
+for seed in $SEEDS; do
+    for family in discrete continuous; do
+        if [[ $family == discrete ]]; then
+            env_ids=$DISCRETE_ENV_IDS
+        else
+            env_ids=$CONTINUOUS_ENV_IDS
         fi
+        for method in $METHODS; do
+            status=0
+            # shellcheck disable=SC2086  # env_ids is a word list on purpose
+            $PYTHON benchmark/run.py \
+                --cwd grids/classic \
+                --skip-exported benchmark/results/classic/runs \
+                --scripts "${method}_${family}.py" \
+                --configs "configs/classic/${method}.toml" \
+                --env-ids $env_ids \
+                --seeds "$seed" \
+                ${tool_args[@]+"${tool_args[@]}"} \
+                -- --no-cuda ${run_args[@]+"${run_args[@]}"} || status=$?
+            statuses+=("$status")
+            if [[ $status == 130 || $status == 2 ]]; then
+                exit "$status"
+            fi
+        done
     done
 done
 for code in 1 75; do

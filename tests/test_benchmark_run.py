@@ -584,8 +584,8 @@ def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Pa
     cmd = ["bash", str(ROOT / "benchmark" / "classic.sh"), "--dry-run", "--cwd", str(tmp_path), "--", "--num-envs", "2"]
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
-    # one grid call per method and family, discrete envs first, in the one grid folder
-    assert result.stdout.count("6 runs in the grid") == 8
+    # one grid call per seed, method and family, seed after seed, discrete envs first, in the one grid folder
+    assert result.stdout.count("2 runs in the grid") == 8 * 3
     commands = [line for line in result.stdout.splitlines() if line.startswith(("(cd ", "# "))]
     assert len(commands) == 4 * 4 * 3 and all(c.startswith(f"(cd {tmp_path} && ") for c in commands)
     runs = []
@@ -608,24 +608,26 @@ def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Pa
             for e, f in families.items()
         }
     )
-    assert [r[4] for r in runs[:6]] == ["CartPole-v1", "Acrobot-v1"] * 3 and runs[0][3] == "vsop"
-    assert {r[4] for r in runs[:24]} == {"CartPole-v1", "Acrobot-v1"}
+    seeds = [int(c.split("--seed ")[1].split()[0]) for c in commands]
+    assert seeds == sorted(seeds) and {r[1:] for r in runs[:16]} == {r[1:] for r in runs}
+    assert [r[4] for r in runs[:2]] == ["CartPole-v1", "Acrobot-v1"] and runs[0][3] == "vsop"
+    assert {r[4] for r in runs[:8]} == {"CartPole-v1", "Acrobot-v1"}
     # every call skips what was exported to the committed results
-    assert result.stdout.count(" exported to benchmark/results/classic/runs, ") == 8
+    assert result.stdout.count(" exported to benchmark/results/classic/runs, ") == 8 * 3
     # ten seeds by default
     del env["SEEDS"]
     default = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
-    assert default.returncode == 0 and default.stdout.count("20 runs in the grid") == 8
+    assert default.returncode == 0 and default.stdout.count("2 runs in the grid") == 8 * 10
 
 
 @pytest.mark.parametrize(
     ("codes", "calls", "expected"),
     [
-        ("0 0 0 0 0 0 0 0", 8, 0),
-        ("0 75 0 1 0 0 0 0", 8, 1),  # failed runs outrank stopped ones, and the other grids still ran
-        ("75 0 0 0 0 0 0 0", 8, 75),
-        ("0 0 130 0 0 0 0 0", 3, 130),  # run.py stopped: the preset stops
-        ("0 2 0 0 0 0 0 0", 2, 2),  # bad input: the same
+        ("0 0 0 0 0 0 0 0 " * 2, 16, 0),
+        ("0 75 0 1 0 0 0 0 " * 2, 16, 1),  # failed runs outrank stopped ones, and the other grids still ran
+        ("75 0 0 0 0 0 0 0 " * 2, 16, 75),
+        ("0 0 130 0 0 0 0 0 " * 2, 3, 130),  # run.py stopped: the preset stops
+        ("0 2 0 0 0 0 0 0 " * 2, 2, 2),  # bad input: the same
     ],
 )
 def test_classic_preset_combines_the_exit_codes_of_its_grids(tmp_path: Path, codes: str, calls: int, expected: int):
@@ -636,7 +638,7 @@ def test_classic_preset_combines_the_exit_codes_of_its_grids(tmp_path: Path, cod
         'codes=($CODES)\nexit "${codes[$((n - 1))]}"\n'
     )
     fake.chmod(0o755)
-    env = {**os.environ, "PYTHON": str(fake), "CALLS": str(tmp_path / "calls"), "CODES": codes}
+    env = {**os.environ, "PYTHON": str(fake), "CALLS": str(tmp_path / "calls"), "CODES": codes, "SEEDS": "1 2"}
     cmd = ["bash", str(ROOT / "benchmark" / "classic.sh")]
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
     assert result.returncode == expected, result.stderr
