@@ -26,7 +26,8 @@ run is used.
 
 Written to `--out` (an existing file there is only replaced with `--overwrite`):
   curves_{env}.png   per env, the mean episodic return over seeds with a 95%
-  curves.csv         bootstrap CI, each seed's returns (with `--smooth K`, their
+  curves.csv         bootstrap CI (`--curve-ci 0.68` for the 68% of the paper's
+                     appendix figures), each seed's returns (with `--smooth K`, their
                      trailing mean over K episodes) linearly interpolated onto a
                      common grid of global steps (`--num-points`) that spans the
                      steps every run of that env covers; the title gives the
@@ -286,12 +287,12 @@ def read_reference(path: Path) -> dict[str, tuple[float, float]]:
 # ----------------------------------------------------------------------------- statistics
 
 
-def interval(scores: np.ndarray, func, reps: int, seed: int):
-    """Point estimate and 95% CI of func(scores) by rliable's stratified bootstrap."""
+def interval(scores: np.ndarray, func, reps: int, seed: int, size: float = 0.95):
+    """Point estimate and CI (95% unless size says otherwise) of func(scores) by rliable's stratified bootstrap."""
     from rliable import library as rly
 
     np.random.seed(seed)  # rliable resamples with numpy's global generator
-    point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps)
+    point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, confidence_interval_size=size)
     return point["x"], ci["x"]
 
 
@@ -511,6 +512,7 @@ def parse_args(argv: list[str]):
     p.add_argument("--last-n", type=int, default=20, help="episodes per seed in the final score")
     p.add_argument("--num-points", type=int, default=100, help="points of the learning-curve step grid")
     p.add_argument("--smooth", type=int, default=1, help="plot each seed's trailing mean over this many episodes")
+    p.add_argument("--curve-ci", type=float, default=0.95, help="size of the learning curves' bootstrap CI")
     p.add_argument(
         "--reference",
         type=Path,
@@ -538,6 +540,8 @@ def parse_args(argv: list[str]):
             raise UsageError(f"--{flag.replace('_', '-')} must be at least 1")
     if not 0 < args.rank_p < 1:
         raise UsageError("--rank-p must be between 0 and 1")
+    if not 0 < args.curve_ci < 1:
+        raise UsageError("--curve-ci must be between 0 and 1")
     if not args.reference.is_file():
         raise UsageError(f"reference score file not found: {args.reference}")
     if args.out.exists() and not args.out.is_dir():
@@ -586,7 +590,9 @@ def write_curves(out: Path, data: dict[str, dict[str, list[RunData]]], args) -> 
                 ys.append(np.interp(grid, xs, smooth(values, args.smooth)))
             ys = np.stack(ys)  # (seeds, points)
             if len(runs) > 1:
-                mean, ci = interval(ys[:, None, :], lambda s: np.mean(s, axis=0)[0], args.reps, args.seed)
+                mean, ci = interval(
+                    ys[:, None, :], lambda s: np.mean(s, axis=0)[0], args.reps, args.seed, args.curve_ci
+                )
             else:
                 mean, ci = ys[0], None
             curves[exp] = (grid, mean, ci, len(runs))

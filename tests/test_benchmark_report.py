@@ -85,10 +85,10 @@ def run_report(argv: list[str]) -> tuple[int, str, str]:
     return rc, out.getvalue(), err.getvalue()
 
 
-def rliable_ci(scores, func, reps: int, seed: int = 0):
-    """What rliable itself gives for the same matrix, function, resamples and seed."""
+def rliable_ci(scores, func, reps: int, seed: int = 0, size: float = 0.95):
+    """What rliable itself gives for the same matrix, function, resamples, seed and CI size."""
     np.random.seed(seed)
-    point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps)
+    point, ci = rly.get_interval_estimates({"x": scores}, func, reps=reps, confidence_interval_size=size)
     return point["x"], ci["x"]
 
 
@@ -218,6 +218,27 @@ def test_learning_curves(report_out):
     for env in ENVS + ["Nowhere-v0"]:
         png = out / f"curves_{env}.png"
         assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_curve_ci_size(fixture_runs: Path, report_out, tmp_path: Path):
+    """--curve-ci 0.68 (the paper's appendix figures): rliable's 68% interval, inside the default 95% one."""
+    out = tmp_path / "out68"
+    argv = [str(fixture_runs / "runs"), "--out", str(out), "--num-points", "11", "--env-ids", "Hopper-v4"]
+    argv += ["--reference", str(fixture_runs / "refs.csv"), "--reps", str(REPS), "--curve-ci", "0.68"]
+    rc, _, err = run_report(argv)
+    assert rc == 0, err
+    rows = [r for r in read_csv(out / "curves.csv") if r["exp_name"] == "alpha"]
+    wide = [r for r in read_csv(report_out[1] / "curves.csv") if (r["env_id"], r["exp_name"]) == ("Hopper-v4", "alpha")]
+    steps = np.array([float(r["step"]) for r in rows])
+    curves = np.array(
+        [np.interp(steps, np.arange(1, EPISODES + 1) * STEP, returns_of("Hopper-v4", "alpha", s)) for s in SEEDS]
+    )
+    _, ci = rliable_ci(curves[:, None, :], lambda s: np.mean(s, axis=0)[0], REPS, size=0.68)
+    np.testing.assert_allclose([float(r["ci_low"]) for r in rows], ci[0], rtol=1e-12)
+    np.testing.assert_allclose([float(r["ci_high"]) for r in rows], ci[1], rtol=1e-12)
+    for narrow, broad in zip(rows, wide):
+        assert float(broad["ci_low"]) < float(narrow["ci_low"]) < float(narrow["ci_high"]) < float(broad["ci_high"])
+    assert run_report([*argv[:-1], "1.5"])[0] == 2
 
 
 def test_aggregate_matches_direct_computation(report_out):
