@@ -781,6 +781,7 @@ def validate_args(args: Args) -> None:
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
+    register_minatar(args.env_id)
     env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
     if ":" not in args.env_id and env_id not in gym.registry:
         # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
@@ -842,6 +843,20 @@ def make_envs(
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
     return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
+
+
+def register_minatar(env_id: str) -> None:
+    """Make the minatar package's ids (MinAtar/Breakout-v1, ...) known if env_id is one: the package registers
+    them when asked, not on import, and importing it takes seconds, so only then."""
+    if not env_id.startswith("MinAtar/") or env_id in gym.registry:
+        return
+    if importlib.util.find_spec("minatar") is None:
+        raise UsageError(
+            f"{env_id} needs the minatar package: pip install minatar (with uv: uv run --extra minatar ...)"
+        )
+    import minatar.gym
+
+    minatar.gym.register_envs()
 
 
 def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:

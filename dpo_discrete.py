@@ -779,6 +779,7 @@ def validate_args(args: Args) -> None:
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
+    register_minatar(args.env_id)
     env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
     if ":" not in args.env_id and env_id not in gym.registry:
         # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
@@ -805,7 +806,9 @@ def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, ev
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, signal.SIG_IGN)
             quiet_library_notices()
-        env = gym.make(env_id, render_mode="rgb_array") if video_dir else gym.make(env_id)
+        register_minatar(env_id)  # a worker started by spawn or forkserver knows only Gymnasium's own ids
+        settings = minatar_as_in_gymnax(env_id) | ({"render_mode": "rgb_array"} if video_dir else {})
+        env = gym.make(env_id, **settings)
         if len(env.observation_space.shape or ()) != 1:  # a Dict or a many-dimensional Box
             env = gym.wrappers.FlattenObservation(env)
         env = gym.wrappers.RecordEpisodeStatistics(env)
@@ -844,6 +847,30 @@ def make_envs(
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
     return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
+
+
+def register_minatar(env_id: str) -> None:
+    """Make the minatar package's ids (MinAtar/Breakout-v1, ...) known if env_id is one: the package registers
+    them when asked, not on import, and importing it takes seconds, so only then."""
+    if not env_id.startswith("MinAtar/") or env_id in gym.registry:
+        return
+    if importlib.util.find_spec("minatar") is None:
+        raise UsageError(
+            f"{env_id} needs the minatar package: pip install minatar (with uv: uv run --extra minatar ...)"
+        )
+    import minatar.gym
+
+    minatar.gym.register_envs()
+
+
+def minatar_as_in_gymnax(env_id: str) -> dict:
+    """gym.make's arguments that make a MinAtar env of the minatar package the gymnax one of the paper's runs ({}
+    for other envs): no sticky actions (the package repeats the previous action with probability 0.1), and an
+    episode cut at gymnax's 1000 steps (Freeway ends itself at 2500 steps in both)."""
+    if not env_id.startswith("MinAtar/"):
+        return {}
+    settings = {"sticky_action_prob": 0.0}
+    return settings if "Freeway" in env_id else settings | {"max_episode_steps": 1000}
 
 
 def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
