@@ -714,3 +714,57 @@ def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     assert sorted(p.name for p in from_export.iterdir()) == files and len(files) == 11
     for name in files:
         assert (out_dir / name).read_bytes() == (from_export / name).read_bytes(), name
+
+
+def test_minatar_preset_grid_is_the_four_methods_on_the_four_games_seed_after_seed(tmp_path: Path):
+    env = {**os.environ, "PYTHON": sys.executable, "SEEDS": "1 2"}
+    cmd = ["bash", str(ROOT / "benchmark" / "minatar.sh"), "--dry-run", "--cwd", str(tmp_path), "--", "--num-envs", "8"]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    # one grid call per seed and method, in the one grid folder, each skipping the committed results
+    assert result.stdout.count("4 runs in the grid") == 4 * 2
+    assert result.stdout.count(" exported to benchmark/results/minatar/runs, ") == 4 * 2
+    commands = [line for line in result.stdout.splitlines() if line.startswith(("(cd ", "# "))]
+    assert len(commands) == 4 * 4 * 2 and all(c.startswith(f"(cd {tmp_path} && ") for c in commands)
+    runs = []
+    for c in commands:
+        script = Path(c.split(" --env-id ")[0].split()[-1]).name
+        config = Path(c.split("--config ")[1].split()[0])
+        exp, seed = c.split("--exp-name ")[1].split()[0], int(c.split("--seed ")[1].split()[0])
+        runs.append((seed, script, config.parent.name, config.name, exp, c.split("--env-id ")[1].split()[0]))
+        # the budget is the config's (1e7 steps); flags after `--` come after the preset's own
+        assert c.endswith("--no-cuda --num-envs 8)")
+    games = [f"MinAtar/{game}-v1" for game in ("Asterix", "Breakout", "Freeway", "SpaceInvaders")]
+    methods = ["vsop", "ppo", "a3c", "dpo"]
+    # seed after seed, method after method, every game of a method in its call
+    assert runs == [
+        (seed, f"{m}_discrete.py", "minatar", f"{m}.toml", m, game)
+        for seed in (1, 2)
+        for m in methods
+        for game in games
+    ]
+
+
+def test_minatar_preset_runs_ten_seeds_and_stops_with_run_py(tmp_path: Path):
+    # a stand-in for the interpreter that records each run.py call and exits with the next code of a list
+    fake = tmp_path / "python"
+    fake.write_text(
+        '#!/usr/bin/env bash\necho "$*" >> "$CALLS"\nn=$(wc -l < "$CALLS")\n'
+        'codes=($CODES)\nexit "${codes[$((n - 1))]:-0}"\n'
+    )
+    fake.chmod(0o755)
+    env = {**os.environ, "PYTHON": str(fake), "CALLS": str(tmp_path / "calls"), "CODES": "0 75 0 1"}
+    env.pop("SEEDS", None)
+    cmd = ["bash", str(ROOT / "benchmark" / "minatar.sh")]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
+    assert result.returncode == 1, result.stderr  # failed runs outrank stopped ones, and the other grids still ran
+    lines = (tmp_path / "calls").read_text().splitlines()
+    assert len(lines) == 4 * 10 and all(
+        line.startswith("benchmark/run.py --cwd grids/minatar --skip-exported benchmark/results/minatar/runs ")
+        for line in lines
+    )
+    assert [line.split("--seeds ")[1].split()[0] for line in lines[::4]] == [str(s) for s in range(1, 11)]
+    (tmp_path / "calls").unlink()
+    env["CODES"] = "0 0 130"  # run.py stopped: the preset stops
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
+    assert result.returncode == 130 and len((tmp_path / "calls").read_text().splitlines()) == 3
