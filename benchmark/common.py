@@ -295,7 +295,8 @@ def find_run_folder(runs_dir: Path, env_id: str, exp_name: str, seed: int, not_b
         name = parse_run_name(p.name)
         if name is None or not p.is_dir():
             continue
-        if (name.env_id, name.exp_name, name.seed) != (env_id, exp_name, seed):
+        # the scripts write a "/" of the env id as "_" (MinAtar_Breakout-v1__...)
+        if (name.env_id, name.exp_name, name.seed) != (env_id.replace("/", "_"), exp_name, seed):
             continue
         # The folder's time is int(time.time()) in the child, so allow the truncation.
         if name.time + 1 < not_before:

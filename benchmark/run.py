@@ -195,7 +195,7 @@ def run_folder_from_log(log: str, cwd: str) -> str | None:
 def newest_run_folder(runs_dir: str, env_id: str, exp_name: str, seed: int, not_before: float) -> str | None:
     """For scripts that do not print their run folder: the newest `{env_id}__{exp_name}__{seed}__{time}`
     made at or after `not_before`, by this machine's clock (the one that named it)."""
-    prefix = f"{env_id}__{exp_name}__{seed}__"
+    prefix = f"{env_id.replace('/', '_')}__{exp_name}__{seed}__"  # the scripts write a "/" of the id as "_"
     best = None
     try:
         names = os.listdir(runs_dir)

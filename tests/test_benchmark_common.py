@@ -75,3 +75,17 @@ def test_help_shows_defaults_and_keeps_the_description(capsys):
     assert "Usage: t --n 3" in text and "\n    t --n 3\n" in p.format_help() and "kept   as written" in p.format_help()
     assert "how many (default: 20)" in text and "names (default: a b)" in text and "zero (default: 0.0)" in text
     assert "a switch (default" not in text and "nothing by default (default" not in text
+
+
+def test_a_run_folder_of_an_env_id_with_a_slash_is_found_by_its_id(tmp_path: Path):
+    """The scripts write the "/" of MinAtar/Breakout-v1 as "_" in the run folder's name; the tools that find a
+    run's folder by its env id (tune.py here, run.py for a script that does not print its folder) look for that."""
+    from benchmark import run
+
+    runs = tmp_path / "runs"
+    for name in ("MinAtar_Breakout-v1__vsop__1__100", "MinAtar_Breakout-v1__vsop__1__200", "Breakout-v1__vsop__1__300"):
+        (runs / name).mkdir(parents=True)
+    newest = runs / "MinAtar_Breakout-v1__vsop__1__200"
+    assert common.find_run_folder(runs, "MinAtar/Breakout-v1", "vsop", 1, not_before=50) == newest
+    assert run.newest_run_folder(str(runs), "MinAtar/Breakout-v1", "vsop", 1, not_before=50) == str(newest)
+    assert common.find_run_folder(runs, "MinAtar/Breakout-v1", "vsop", 2, not_before=50) is None

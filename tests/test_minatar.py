@@ -13,7 +13,7 @@ import gymnasium as gym
 import pytest
 import torch
 
-from tests.harness import ROOT, load_script, run_in_process, scalars
+from tests.harness import ROOT, load_script, run_dirs, run_in_process, scalars
 from tests.test_continuous_runs import LOGGED
 
 SCRIPTS = ["vsop_discrete", "ppo_discrete", "a3c_discrete", "dpo_discrete"]
@@ -31,6 +31,7 @@ TABLE_5 = dict(num_envs=128, gamma=0.99, activation="relu", ent_coef=0.01)
 TABLE_5 = {
     "vsop": dict(TABLE_5, learning_rate=7.5e-4, num_steps=32, gae_lambda=0.82, num_minibatches=16, update_epochs=9),
     "ppo": dict(TABLE_5, learning_rate=9e-4, num_steps=64, gae_lambda=0.7, num_minibatches=8, update_epochs=10),
+    # README, Differences: "GAE lambda" of configs/minatar/a3c.toml: the table's 0.87, not a3c_minatar.py's 0.866
     "a3c": dict(TABLE_5, learning_rate=7e-4, num_steps=4, gae_lambda=0.87, num_minibatches=2, update_epochs=1),
     "dpo": dict(TABLE_5, learning_rate=1e-3, num_steps=16, gae_lambda=0.7, num_minibatches=8, update_epochs=6),
 }
@@ -78,7 +79,7 @@ def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tm
     """README, Differences: "MinAtar envs". The minatar package's MinAtar/{game}-v1 with gymnax's settings: the
     minimal action set, no sticky actions, episodes cut at 1000 steps (Freeway ends its own at 2500). Then
     configs/minatar/vsop.toml on MinAtar/Breakout-v1 with 4 envs: two iterations, the usual tags, an evaluation
-    episode; the run folder sits under runs/MinAtar/, as the env id says."""
+    episode; the run folder is runs/MinAtar_Breakout-v1__..., in runs/ itself as every run's."""
     for game, (num_actions, obs_dim) in GAMES.items():
         args = make_args(vsop, env_id=f"MinAtar/{game}-v1", norm_obs=False, norm_reward=False)
         vsop.validate_args(args)
@@ -99,8 +100,8 @@ def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tm
     assert run_in_process(vsop, flags, tmp_path) == 0
     out = capsys.readouterr().out
     assert f"iteration 2/2, global_step={steps}" in out and "eval: mean episodic_return=" in out
-    (run_dir,) = (tmp_path / "runs" / "MinAtar").iterdir()
-    assert run_dir.name.startswith("Breakout-v1__vsop__1__")
+    (run_dir,) = run_dirs(tmp_path)
+    assert run_dir.name.startswith("MinAtar_Breakout-v1__vsop__1__")
     logged = scalars(run_dir)
     assert LOGGED <= set(logged)
     assert [step for step, _ in logged["charts/learning_rate"]] == [steps // 2, steps]
