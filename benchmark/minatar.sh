@@ -13,7 +13,8 @@
 #   uv run --extra minatar bash benchmark/minatar.sh --workers 2
 #   uv run --extra minatar bash benchmark/minatar.sh --dry-run         # look first
 #   METHODS="vsop ppo" ENV_IDS=MinAtar/Breakout-v1 SEEDS="1 2" uv run --extra minatar bash benchmark/minatar.sh \
-#       -- --total-timesteps 1000000                                    # the presets' check: Breakout at 1M
+#       --cwd grids/minatar_1m -- --total-timesteps 1000000            # the presets' check: Breakout at 1M
+# (one run per grid call there, so one at a time: the README's run.py commands run the two seeds together)
 # then export the finished runs (small CSVs, to keep) and report them:
 #   uv run python benchmark/export.py grids/minatar/runs --out benchmark/results/minatar/runs
 #   uv run python benchmark/report.py benchmark/results/minatar/runs --out benchmark/results/minatar \
