@@ -22,7 +22,7 @@ import pytest
 
 from tests.harness import ROOT, load_script
 
-FAMILIES = {family: sorted(ROOT.glob(f"*_{family}.py")) for family in ("continuous", "discrete", "procgen")}
+FAMILIES = {family: sorted(ROOT.glob(f"*_{family}.py")) for family in ("continuous", "discrete", "procgen", "envpool")}
 
 # names whose code is the algorithm, and so may differ between the scripts that define them
 ALGORITHM_SPECIFIC = {
@@ -40,6 +40,7 @@ FAMILY_SPECIFIC = {
     "continuous": {},
     "discrete": {},
     "procgen": {"torso": "the IMPALA CNN, or with consistent dropout and a spectrally normalised dense layer"},
+    "envpool": {},
 }
 # names that the scripts share except the ones named here, and why those differ
 SCRIPT_SPECIFIC = {
