@@ -1,0 +1,1283 @@
+"""A3C on thousands of MuJoCo envs at once (EnvPool): the massively parallel regime of the paper's Table 6.
+
+Advantage actor-critic (Mnih et al., 2016), the algorithm that VSOP changes in three ways in "ReLU to the
+Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages", Jesson et al. (ICML 2024),
+arXiv:2306.01460: the policy gradient -mean(A log pi) with the plain advantage (no ratio, no clipping of the
+objective), the value loss 0.5 * mean((V - R)^2), separate actor and critic networks. Synchronous, as the
+authors' Brax A3C: thousands of envs take the place of asynchronous workers. `diff a3c_envpool.py
+vsop_envpool.py` shows what VSOP changes.
+
+The defaults are Table 6's, tuned on Brax's MuJoCo tasks in JAX (2048 envs x 5 steps), and, where the table
+is silent, the authors' Brax script (Adam). EnvPool steps the Gymnasium MuJoCo tasks in C++ threads; the
+rollout, the normalisation of observations and rewards (over all envs, as PureJaxRL's) and GAE are batched
+tensors on the device.
+
+Usage:
+    python a3c_envpool.py --env-id Hopper-v4
+    python a3c_envpool.py --env-id Ant-v4 --num-envs 256 --seed 2
+    python a3c_envpool.py --resume runs/Hopper-v4__a3c_envpool__1__1700000000
+    python a3c_envpool.py --eval-only --resume runs/Hopper-v4__a3c_envpool__1__1700000000 --eval-episodes 10
+"""
+
+import collections
+import copy
+import dataclasses
+import datetime
+import difflib
+import functools
+import importlib.util
+import math
+import os
+import random
+import shutil
+import signal
+import sys
+import time
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+SCRIPT = Path(__file__).stem
+
+
+@dataclass
+class Args:
+    exp_name: Annotated[
+        str, tyro.conf.arg(help_behavior_hint=f"(default: the --config file's name, else {SCRIPT})")
+    ] = SCRIPT
+    """the name of this experiment; part of the run folder's name"""
+    seed: int = 1
+    """seed of the experiment"""
+    config: str | None = None
+    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    torch_threads: int = 1
+    """CPU threads for torch; one is fastest for these small networks"""
+    env_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, the cores torch leaves free)")] = 0
+    """EnvPool's worker threads; 0: one per core less --torch-threads on the CPU (at least 1), one per core on CUDA"""
+    compile: bool = True
+    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    track: bool = False
+    """track the run with Weights and Biases"""
+    wandb_project_name: str = "vsop"
+    """the wandb project name"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
+        default_factory=sys.stdout.isatty
+    )
+    """show a progress bar; plain log lines otherwise"""
+
+    log_every: int = 256
+    """log the losses, learning rate and SPS and show the progress every this many steps (and at the end)"""
+
+    # Checkpoints and evaluation
+    checkpoint_every: int = 1_024_000
+    """write runs/{run_name}/checkpoint.pt every this many steps (and at the end; 0 disables)"""
+    resume: str | None = None
+    """continue the run of this checkpoint (the file or its run folder)"""
+    save_model: bool = False
+    """write runs/{run_name}/model.pt at the end"""
+    eval_episodes: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, with --eval-only 10)")] = 0
+    """evaluate the final policy deterministically for this many episodes"""
+    eval_only: bool = False
+    """only evaluate the policy of --resume, no training"""
+
+    # Algorithm (defaults: the paper's Table 6, A3C column; the rest as the authors' a3c_mujoco_jax.py)
+    env_id: str = "Hopper-v4"
+    """the id of the environment: one of EnvPool's Gymnasium MuJoCo tasks (Hopper-v4, Ant-v4, ...)"""
+    total_timesteps: int = 50_000_000
+    """total timesteps of the experiment"""
+    learning_rate: float = 7e-4
+    """the learning rate of the optimizer"""
+    optimizer: Literal["rmsprop", "adam"] = "adam"
+    """the optimizer: Adam, as the authors' Brax A3C, or RMSprop, as in A3C and the paper's MuJoCo runs"""
+    adam_eps: float = 1e-5
+    """the epsilon of the optimizer (RMSprop or Adam)"""
+    num_envs: int = 2048
+    """the number of parallel environments"""
+    num_steps: int = 5
+    """the number of steps to run in each environment per rollout"""
+    anneal_lr: bool = True
+    """anneal the learning rate linearly to 0"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    gae_lambda: float = 0.97
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: int = 2
+    """the number of minibatches per epoch"""
+    update_epochs: int = 1
+    """the number of epochs over each rollout"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 1.0
+    """coefficient of the value loss 0.5 * mean((V - R)^2)"""
+    max_grad_norm: float = 1.0
+    """the maximum norm for gradient clipping"""
+    norm_obs: bool = True
+    """normalise observations by the running mean and variance over all envs"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return over all envs"""
+
+    # Network
+    width: int = 128
+    """width of the hidden layers"""
+    activation: Literal["relu", "tanh"] = "relu"
+    """activation of the hidden layers"""
+
+
+def validate_algorithm_args(args: Args) -> None:
+    """Reject settings of this algorithm that cannot train (validate_args checks the ones all scripts share);
+    A3C has none of its own."""
+
+
+# ---------------------------------------------------------------- network
+
+
+def layer_init(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(in_dim: int, out_dim: int, out_gain: float, args: Args) -> nn.Sequential:
+    """Two hidden layers, each followed by the activation; a linear output layer."""
+    activation = {"relu": nn.ReLU, "tanh": nn.Tanh}[args.activation]
+    layers = []
+    for d_in in (in_dim, args.width):
+        layers += [layer_init(nn.Linear(d_in, args.width), math.sqrt(2)), activation()]
+    layers.append(layer_init(nn.Linear(args.width, out_dim), out_gain))
+    return nn.Sequential(*layers)
+
+
+class Agent(nn.Module):
+    """Separate actor and critic; a diagonal Gaussian policy with a state-independent log-std."""
+
+    def __init__(self, obs_dim: int, act_dim: int, args: Args):
+        super().__init__()
+        self.critic = mlp(obs_dim, 1, 1.0, args)
+        self.actor_mean = mlp(obs_dim, act_dim, 0.01, args)
+        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample an action; also return the mean it was drawn around."""
+        mean = self.actor_mean(obs)
+        return mean + self.actor_logstd.exp() * torch.randn_like(mean), mean
+
+    def log_prob_entropy(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logprob = gaussian_log_prob(action, self.actor_mean(obs), self.actor_logstd)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.actor_logstd).sum(-1).expand_as(logprob)
+        return logprob, entropy
+
+
+def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, logstd: torch.Tensor) -> torch.Tensor:
+    """log N(action; mean, exp(logstd)^2), summed over the action dimensions."""
+    return (-0.5 * ((action - mean) / logstd.exp()).square() - logstd - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
+    """RMSprop, as in A3C, with torch's smoothing constant alpha = 0.99, or Adam without weight decay; foreach: one
+    kernel per operation for all parameters instead of one per parameter, which matters at 5 steps an update."""
+    if args.optimizer == "adam":
+        return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, foreach=True)
+    return torch.optim.RMSprop(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, alpha=0.99, foreach=True)
+
+
+# ---------------------------------------------------------------- loss and advantages
+
+
+def a3c_loss(
+    logprob: torch.Tensor,
+    entropy: torch.Tensor,
+    value: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    args: Args,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """-mean(A log pi) + vf_coef * 0.5 mean((V - R)^2) - ent_coef * entropy.
+
+    The policy gradient with the plain advantage: no probability ratio, no clipping, no advantage
+    normalisation. VSOP's loss is this one with relu(A) in place of A.
+    """
+    pg_loss = -(advantages * logprob).mean()
+    v_loss = 0.5 * (value - returns).square().mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    return loss, pg_loss, v_loss, entropy_loss
+
+
+def gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    dones: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> torch.Tensor:
+    """Generalised advantage estimates, tensors shaped [num_steps, num_envs]; the loop runs over the steps only.
+
+    next_values[t] is the value of the state reached by step t, already 0 where it is terminal;
+    dones[t] marks the end of an episode at step t, which cuts the lambda-return there.
+    """
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(len(rewards))):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        last = delta + gamma * lam * (1.0 - dones[t]) * last
+        advantages[t] = last
+    return advantages
+
+
+# ---------------------------------------------------------------- rollout and update
+
+
+@dataclass
+class Batch:
+    """One rollout, tensors shaped [num_steps, num_envs, ...] on the device, and the values and advantages
+    computed from it.
+
+    Row t of env e is that env's t-th transition of the rollout; EnvPool's reset steps are not among them.
+    """
+
+    obs: torch.Tensor  # normalised, as the network sees them
+    actions: torch.Tensor
+    logprobs: torch.Tensor  # under the policy each action was sampled from
+    rewards: torch.Tensor  # scaled, as the update sees them
+    dones: torch.Tensor  # 1.0 where the episode ended at this step (terminated or truncated)
+    next_obs: torch.Tensor  # each env's observation after its last transition of the rollout
+    values: torch.Tensor | None = None  # V(obs), set with the advantages by rollout_and_advantages
+    advantages: torch.Tensor | None = None
+
+    @property
+    def returns(self) -> torch.Tensor:
+        """The lambda-returns, the critic's regression targets."""
+        return self.advantages + self.values
+
+
+def collect_rollout(
+    agent: Agent, envs: "EnvPoolVector", args: Args, device: torch.device, on_episode, timings: dict
+) -> Batch:
+    """Step every env until each has num_steps transitions, with actions sampled from the agent's policy.
+
+    A step that EnvPool spends resetting an env (the step after the end of its episode) is no transition and
+    is left out, so an env with a reset in the rollout takes one step more; an env that has its num_steps
+    already steps on (its surplus steps are not used). timings["env"] and timings["act"] add the seconds
+    spent in EnvPool's step (with the normalisation) and in acting (the forward pass and the bookkeeping).
+    """
+    T, E = args.num_steps, args.num_envs
+    obs = torch.empty((T, E, envs.obs_dim), device=device)
+    actions = torch.empty((T, E, envs.act_dim), device=device)
+    means = torch.empty_like(actions)
+    rewards, dones = torch.zeros((T, E), device=device), torch.zeros((T, E), device=device)
+    next_obs = torch.empty((E, envs.obs_dim), device=device)
+    count = torch.zeros(E, dtype=torch.long, device=device)  # transitions so far of each env
+    step = 0
+    while bool((count < T).any()):
+        start = time.perf_counter()
+        current = envs.obs
+        action, mean = agent.act(current)
+        # record before stepping: the step replaces envs.obs and envs.resetting
+        record = (~envs.resetting & (count < T)).nonzero().squeeze(1)
+        rows = count[record]
+        obs[rows, record], actions[rows, record], means[rows, record] = current[record], action[record], mean[record]
+        action_np = action.cpu().numpy()
+        stepped = time.perf_counter()
+        reward, done, episodes = envs.step(action_np)
+        timings["env"] += time.perf_counter() - stepped
+        rewards[rows, record], dones[rows, record] = reward[record], done[record].float()
+        count[record] += 1
+        full = record[count[record] == T]
+        next_obs[full] = envs.obs[full]
+        for episodic_return, length in episodes:
+            on_episode(step, episodic_return, length)
+        step += 1
+        timings["act"] += time.perf_counter() - start
+    timings["act"] -= timings["env"]
+    # log-probabilities under the policy each action was sampled from, computed once for the whole rollout
+    logprobs = gaussian_log_prob(actions, means, agent.actor_logstd)
+    return Batch(obs, actions, logprobs, rewards, dones, next_obs)
+
+
+def values_for_gae(batch: Batch, value_fn) -> tuple[torch.Tensor, torch.Tensor]:
+    """Values of every state in the batch and of the state after each step (0 where that state is terminal).
+
+    value_fn maps a tensor of observations to their values; it sees every state of the batch in one call.
+    """
+    T, E = batch.rewards.shape
+    v = value_fn(torch.cat([batch.obs.reshape(T * E, -1), batch.next_obs]))
+    values = v[: T * E].reshape(T, E)
+    next_values = torch.cat([values[1:], v[None, T * E :]]) * (1.0 - batch.dones)
+    return values, next_values
+
+
+def rollout_and_advantages(
+    agent: Agent, envs: "EnvPoolVector", args: Args, device: torch.device, on_episode, timings: dict
+) -> Batch:
+    """Collect a rollout and its GAE advantages; timings["values"] adds the seconds of the values and GAE (on
+    CUDA, of queuing them: the GPU's work shows in the next phase that waits for it)."""
+    with torch.inference_mode():
+        batch = collect_rollout(agent, envs, args, device, on_episode, timings)
+        start = time.perf_counter()
+        batch.values, next_values = values_for_gae(batch, agent.get_value)
+    batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
+    timings["values"] += time.perf_counter() - start
+    return batch
+
+
+def minibatch_loss(
+    agent: Agent, obs: torch.Tensor, actions: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor, args: Args
+) -> tuple[torch.Tensor, ...]:
+    """a3c_loss of one minibatch, and the log-probabilities; the part of the update that --compile compiles."""
+    logprob, entropy = agent.log_prob_entropy(obs, actions)
+    value = agent.get_value(obs)
+    return *a3c_loss(logprob, entropy, value, advantages, returns, args), logprob
+
+
+def compile_loss(args: Args, device: torch.device):
+    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
+    if not args.compile:
+        return minibatch_loss
+    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
+    if device.type == "cpu" and shutil.which(compiler) is None:
+        print(
+            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+            "(install it, or pass --no-compile)",
+            file=sys.stderr,
+        )
+        return minibatch_loss
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    torch._inductor.config.fallback_random = True
+    compiled = torch.compile(minibatch_loss, dynamic=False)
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        try:
+            return compiled(*inputs)
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            print(
+                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
+            compiled = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
+
+
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
+
+
+def update(
+    agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
+) -> dict[str, torch.Tensor]:
+    """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
+
+    loss_fn is minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
+    """
+    agent.train()
+    device = batch.obs.device
+    obs = batch.obs.reshape(-1, batch.obs.shape[-1])
+    actions = batch.actions.reshape(-1, batch.actions.shape[-1])
+    advantages = torch.as_tensor(batch.advantages.reshape(-1), dtype=torch.float32, device=device)
+    returns = torch.as_tensor(batch.returns.reshape(-1), dtype=torch.float32, device=device)
+    old_logprobs = batch.logprobs.reshape(-1)
+    batch_size = obs.shape[0]
+    minibatch_size = batch_size // args.num_minibatches
+    params = list(agent.parameters())
+    losses, grad_norms = [], []  # of every minibatch, for check_finite
+    for _ in range(args.update_epochs):
+        # shuffle once per epoch; the minibatches are then contiguous slices (views, no gathers)
+        perm = torch.randperm(batch_size, device=device)
+        shuffled = [t[perm] for t in (obs, actions, advantages, returns, old_logprobs)]
+        for start in range(0, batch_size, minibatch_size):
+            mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
+                t[start : start + minibatch_size] for t in shuffled
+            )
+            loss, pg_loss, v_loss, entropy_loss, logprob = loss_fn(
+                agent, mb_obs, mb_actions, mb_advantages, mb_returns, args
+            )
+            for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+                p.grad = None
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+            losses.append(loss.detach())
+            grad_norms.append(grad_norm)
+            optimizer.step()
+    check_finite(losses, grad_norms, iteration)
+    with torch.no_grad():
+        logratio = logprob - mb_old_logprobs
+        approx_kl = ((logratio.exp() - 1) - logratio).mean()
+    return {"value_loss": v_loss, "policy_loss": pg_loss, "entropy": entropy_loss, "approx_kl": approx_kl}
+
+
+def advantage_histograms(batch: Batch) -> dict[str, torch.Tensor]:
+    """What is logged as histograms/: the advantages."""
+    return {"advantages": batch.advantages.cpu()}
+
+
+# ---------------------------------------------------------------- main
+
+
+def main(args: Args) -> int:
+    """Train, or with --eval-only evaluate; returns the exit code: 0 when the run has finished, EXIT_STOPPED
+    when a signal stopped it early (its checkpoint resumes it)."""
+    validate_args(args)
+    if args.resume is not None:
+        checkpoint_path, checkpoint = load_checkpoint(args.resume)
+        run_dir = checkpoint_path.parent
+    else:
+        checkpoint, run_dir = None, Path("runs", new_run_name(args))
+    run_name = run_dir.name
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.set_num_threads(args.torch_threads)
+    device = select_device(args)
+    start_iteration = checkpoint["iteration"] + 1 if checkpoint is not None else 1
+    # a resumed run's envs start from a fresh reset, under seeds of their own
+    envs = make_envs(args, device, args.seed + start_iteration - 1)
+    agent = Agent(envs.obs_dim, envs.act_dim, args).to(device)
+    optimizer = make_optimizer(agent, args)
+    loss_fn = compile_loss(args, device)
+    global_step = 0
+    if checkpoint is not None:
+        if not args.eval_only and "optimizer" not in checkpoint:
+            envs.close()
+            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
+        try:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+        except (RuntimeError, ValueError):
+            envs.close()
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments "
+                f"({network_mismatch(args, checkpoint['args'])})"
+            ) from None
+        global_step = checkpoint["global_step"]
+        if args.eval_only:
+            envs.close()
+            policy = Policy(agent, args, checkpoint["env_statistics"], device)
+            run_evaluation(policy, args, run_name, run_dir, global_step)
+            return 0
+        if start_iteration > num_iterations:
+            envs.close()
+            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
+            return 0
+    print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
+    lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
+
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=dataclasses.asdict(args),
+            name=run_name,
+            id=run_name,
+            resume="allow",
+            save_code=True,
+        )
+    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
+    if checkpoint is None:
+        writer.add_text(
+            "hyperparameters",
+            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+        )
+    checkpoint_path = run_dir / "checkpoint.pt"
+    stop = StopRequest(checkpoint_path)
+    progress = Progress(args, num_iterations, global_step)
+
+    def on_episode(step: int, episodic_return: float, length: int) -> None:
+        """Logged, not printed: thousands of envs end hundreds of episodes an iteration."""
+        episode_step = global_step + min(step + 1, args.num_steps) * args.num_envs
+        writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+        writer.add_scalar("charts/episodic_length", length, episode_step)
+        progress.episode(episodic_return)
+
+    envs.reset()
+    # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
+    last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, start_iteration - 1))
+    try:
+        for iteration in range(start_iteration, num_iterations + 1):
+            if args.anneal_lr:
+                for group in optimizer.param_groups:
+                    group["lr"] = lr_at(iteration)
+            timings = dict.fromkeys(("env", "act", "values", "update"), 0.0)  # seconds of each phase
+            batch = rollout_and_advantages(agent, envs, args, device, on_episode, timings)
+            global_step += batch_size
+            start = time.perf_counter()
+            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+            timings["update"] = time.perf_counter() - start
+
+            stopping = stop.requested and iteration < num_iterations
+            # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
+            # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
+            paced = stopping or iteration == num_iterations or reached(args.log_every, global_step, batch_size)
+            sps = progress.iteration(iteration, global_step, show=paced)
+            if paced:
+                if not all(torch.isfinite(p).all() for p in agent.parameters()):
+                    raise Diverged(f"non-finite parameters at iteration {iteration}")
+                last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, iteration))
+                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+                for name, value in stats.items():
+                    writer.add_scalar(f"losses/{name}", value.item(), global_step)
+                writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
+                for name, values in advantage_histograms(batch).items():
+                    writer.add_histogram(f"histograms/{name}", values, global_step)
+                if sps is not None:
+                    writer.add_scalar("charts/SPS", sps, global_step)
+                for name, seconds in timings.items():
+                    writer.add_scalar(f"time/{name}", seconds, global_step)
+
+            if stopping or (
+                args.checkpoint_every
+                and (iteration == num_iterations or reached(args.checkpoint_every, global_step, batch_size))
+            ):
+                save_checkpoint(
+                    checkpoint_path, agent, optimizer, env_statistics(envs, args), args, global_step, iteration
+                )
+            if stopping:
+                progress.print(
+                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
+                    f"continue with --resume {run_dir}"
+                )
+                return EXIT_STOPPED
+        env_stats = env_statistics(envs, args)
+    except Diverged as e:
+        agent.load_state_dict(last_finite[0])
+        optimizer.load_state_dict(last_finite[1])
+        save_checkpoint(
+            checkpoint_path, agent, optimizer, env_statistics(envs, args), args, last_finite[2], last_finite[3]
+        )
+        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
+    finally:
+        progress.close()
+        writer.close()
+        envs.close()
+    save_and_evaluate(agent, args, run_name, run_dir, env_stats, device, global_step)
+    return 0
+
+
+# ==================================================================================================
+# Plumbing: configuration, validation, environments, checkpoints, signals, progress, evaluation.
+# The same in every script of the family (tests/test_script_family.py keeps it so).
+# ==================================================================================================
+
+
+# ---------------------------------------------------------------- errors
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line and exit code 2, before any training."""
+
+
+class Diverged(Exception):
+    """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
+
+
+# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
+# try again later); a finished run exits 0, so a grid runner knows which runs to resume
+EXIT_STOPPED = 75
+
+
+# ---------------------------------------------------------------- configuration
+
+
+def load_config(path: str) -> dict:
+    """Read a TOML file of Args fields, checking every key and the type of every value."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    fields = {f.name: f for f in dataclasses.fields(Args)}
+    hints = typing.get_type_hints(Args)
+    for key, value in values.items():
+        if key not in fields or key == "config":
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
+        if not _has_type(value, hints[key]):
+            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
+        if hints[key] is float:  # TOML writes 2048 for 2048.0
+            values[key] = float(value)
+    return values
+
+
+def _has_type(value, hint) -> bool:
+    if typing.get_origin(hint) is Literal:
+        return value in typing.get_args(hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, hint)
+
+
+def _type_name(hint) -> str:
+    if typing.get_origin(hint) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(hint))
+    return getattr(hint, "__name__", str(hint))
+
+
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress")
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
+
+    A new run with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes.
+    """
+    args = tyro.cli(Args, args=argv)
+    defaults = Args()
+    if args.resume is not None:
+        saved = load_checkpoint(args.resume)[1]["args"]
+        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
+        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
+    elif args.config is not None:
+        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
+    if args.config is not None:
+        defaults = dataclasses.replace(defaults, **load_config(args.config))
+    if args.eval_only:
+        defaults = dataclasses.replace(defaults, eval_episodes=10)
+    if defaults != Args():
+        args = tyro.cli(Args, args=argv, default=defaults)
+    if args.resume is not None and not args.eval_only:
+        dropped = [
+            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
+            for k, v in saved.items()
+            if k == "eval_episodes" and v and v != getattr(args, k)
+        ]
+        if dropped:
+            print(
+                f"note: the run was started with {' '.join(dropped)}, which --resume does not carry over "
+                "(a setting of each invocation); give it again to keep it",
+                file=sys.stderr,
+            )
+    return args
+
+
+def validate_args(args: Args) -> None:
+    """Reject settings that cannot train, before anything is built."""
+    for name in (
+        "total_timesteps",
+        "num_envs",
+        "num_steps",
+        "num_minibatches",
+        "update_epochs",
+        "width",
+        "torch_threads",
+    ):
+        if getattr(args, name) <= 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("learning_rate", "max_grad_norm", "adam_eps"):
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
+    if args.log_every <= 0:
+        raise UsageError(f"--log-every must be positive, got {args.log_every}")
+    if args.checkpoint_every < 0 or args.eval_episodes < 0:
+        raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches:
+        raise UsageError(
+            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
+        )
+    if args.total_timesteps < batch_size:
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
+        )
+    if args.eval_only and args.resume is None:
+        raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
+    if args.env_threads < 0:
+        raise UsageError(f"--env-threads must not be negative, got {args.env_threads}")
+    validate_algorithm_args(args)
+    if args.env_id not in MUJOCO_TASKS:
+        close = difflib.get_close_matches(args.env_id, MUJOCO_TASKS, n=3)
+        hint = f"did you mean {', '.join(close)}?" if close else f"one of {', '.join(MUJOCO_TASKS)}"
+        raise UsageError(f"{args.env_id!r} is not one of EnvPool's MuJoCo tasks; {hint}")
+
+
+# ---------------------------------------------------------------- environments
+
+# EnvPool's Gymnasium MuJoCo tasks, the versions of the paper's MuJoCo experiments
+MUJOCO_TASKS = (
+    "Ant-v4",
+    "HalfCheetah-v4",
+    "Hopper-v4",
+    "Humanoid-v4",
+    "HumanoidStandup-v4",
+    "InvertedDoublePendulum-v4",
+    "InvertedPendulum-v4",
+    "Pusher-v4",
+    "Reacher-v4",
+    "Swimmer-v4",
+    "Walker2d-v4",
+)
+
+
+class RunningMeanStd:
+    """The running mean and variance of batches of vectors (Chan et al.'s parallel update), as float64 tensors on
+    the device; it starts from mean 0, variance 1 and a count of 1e-4, as PureJaxRL's and Gymnasium's do."""
+
+    def __init__(self, shape: tuple[int, ...], device: torch.device):
+        self.mean = torch.zeros(shape, dtype=torch.float64, device=device)
+        self.var = torch.ones(shape, dtype=torch.float64, device=device)
+        self.count = 1e-4
+
+    def update(self, x: torch.Tensor) -> None:
+        """Add the rows of x."""
+        n = x.shape[0]
+        if n == 0:
+            return
+        mean, var = x.mean(0), x.var(0, unbiased=False)
+        delta, total = mean - self.mean, self.count + n
+        self.mean = self.mean + delta * n / total
+        self.var = (self.var * self.count + var * n + delta.square() * self.count * n / total) / total
+        self.count = total
+
+    def state(self) -> dict:
+        return {"mean": self.mean.cpu(), "var": self.var.cpu(), "count": self.count}
+
+    def load_state(self, state: dict) -> None:
+        self.mean, self.var = state["mean"].to(self.mean.device), state["var"].to(self.var.device)
+        self.count = state["count"]
+
+
+class EnvPoolVector:
+    """An EnvPool vector env of a MuJoCo task (its Gymnasium API) as tensors on the device, its reset steps marked.
+
+    EnvPool resets a finished env on that env's next step: the action is ignored and the step returns the first
+    observation of a new episode with reward 0. `resetting` marks the envs whose next step is such a reset step;
+    it is no transition, so it is neither counted in an episode nor in the reward statistics, and the rollout
+    leaves it out. Actions are clipped to the action box. As PureJaxRL's NormalizeVecObservation and
+    NormalizeVecReward (neither clipped): with norm_obs, each batch of observations EnvPool returns updates the
+    running mean and variance over all envs and is normalised by them; with norm_reward, the discounted return
+    G <- G * gamma * (1 - done) + r of every env that made a transition updates its running variance, by whose
+    std the rewards are divided. Episode returns and lengths are the raw ones.
+    """
+
+    def __init__(self, env, num_envs: int, args: Args, device: torch.device):
+        self.env, self.num_envs, self.device, self.gamma = env, num_envs, device, args.gamma
+        self.norm_obs, self.norm_reward = args.norm_obs, args.norm_reward
+        self.obs_dim = int(np.prod(env.observation_space.shape))
+        self.act_dim = int(np.prod(env.action_space.shape))
+        self.low, self.high = env.action_space.low, env.action_space.high
+        self.obs_rms = RunningMeanStd((self.obs_dim,), device)
+        self.return_rms = RunningMeanStd((), device)
+        self.obs = None
+
+    def reset(self) -> torch.Tensor:
+        obs, _ = self.env.reset()
+        self.obs = self.normalize(obs)
+        E = self.num_envs
+        self.resetting = torch.zeros(E, dtype=torch.bool, device=self.device)
+        self.episode_return = torch.zeros(E, dtype=torch.float64, device=self.device)
+        self.episode_length = torch.zeros(E, dtype=torch.long, device=self.device)
+        self.discounted_return = torch.zeros(E, dtype=torch.float64, device=self.device)
+        return self.obs
+
+    def normalize(self, obs: np.ndarray) -> torch.Tensor:
+        x = torch.as_tensor(obs, dtype=torch.float64, device=self.device).reshape(self.num_envs, -1)
+        if self.norm_obs:
+            self.obs_rms.update(x)
+            x = (x - self.obs_rms.mean) / torch.sqrt(self.obs_rms.var + 1e-8)
+        return x.float()
+
+    def step(self, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, list[tuple[float, int]]]:
+        """Step every env; returns the (scaled) rewards, the ends of episodes and the finished episodes' raw
+        (return, length); on a reset step the reward is 0 and no episode ends. The observations are in .obs."""
+        obs, reward, terminated, truncated, _ = self.env.step(np.clip(actions, self.low, self.high))
+        self.obs = self.normalize(obs)
+        valid = ~self.resetting
+        done = torch.as_tensor(np.logical_or(terminated, truncated), device=self.device) & valid
+        reward = torch.as_tensor(reward, dtype=torch.float64, device=self.device) * valid
+        self.episode_return += reward
+        self.episode_length += valid
+        episodes = list(zip(self.episode_return[done].tolist(), self.episode_length[done].tolist()))
+        self.episode_return.masked_fill_(done, 0.0)
+        self.episode_length.masked_fill_(done, 0)
+        if self.norm_reward:
+            discounted = self.discounted_return * self.gamma * (~done) + reward
+            self.discounted_return = torch.where(valid, discounted, self.discounted_return)
+            self.return_rms.update(self.discounted_return[valid])
+            reward = reward / torch.sqrt(self.return_rms.var + 1e-8)
+        self.resetting = done
+        return reward.float(), done, episodes
+
+    def close(self) -> None:
+        close = getattr(self.env, "close", None)
+        if close is not None:
+            close()
+
+
+def make_pool(env_id: str, num_envs: int, seed: int, num_threads: int):
+    """EnvPool's vector env of num_envs envs of the task, env i seeded with seed + i."""
+    try:
+        import envpool
+    except ModuleNotFoundError:
+        raise UsageError("these scripts need EnvPool: pip install envpool") from None
+    try:
+        return envpool.make(
+            env_id, env_type="gymnasium", num_envs=num_envs, seed=seed, num_threads=min(num_threads, num_envs)
+        )
+    except Exception as e:
+        raise UsageError(f"cannot make environment {env_id!r}: {type(e).__name__}: {e}") from None
+
+
+def env_threads(args: Args, device: torch.device) -> int:
+    """EnvPool's worker threads: --env-threads, or by default the cores that torch's threads leave free on the
+    CPU (at least one) and every core on CUDA. The rollout alternates between the forward pass and the envs'
+    step, so the two never run at once; on the CPU they share the cores."""
+    if args.env_threads:
+        return args.env_threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return cores if device.type == "cuda" else max(1, cores - args.torch_threads)
+
+
+def make_envs(args: Args, device: torch.device, seed: int) -> EnvPoolVector:
+    """The training envs: num_envs envs of the task, env i seeded with seed + i."""
+    env = make_pool(args.env_id, args.num_envs, seed, env_threads(args, device))
+    return EnvPoolVector(env, args.num_envs, args, device)
+
+
+def task_spaces(env_id: str):
+    """The observation and action spaces of a task, from EnvPool's spec (no env is made)."""
+    import envpool
+
+    spec = envpool.make_spec(env_id)
+    return spec.observation_space, spec.action_space
+
+
+def network_mismatch(args: Args, saved: dict) -> str:
+    """What differs between a run's saved arguments and these, for the error of a network that does not load."""
+    if saved["env_id"] != args.env_id:
+        sizes = {}
+        for env_id in (saved["env_id"], args.env_id):
+            obs_space, action_space = task_spaces(env_id)
+            sizes[env_id] = f"observations {obs_space.shape[0]}, actions {action_space.shape[0]}"
+        return f"the run's {saved['env_id']} has {sizes[saved['env_id']]}; {args.env_id} has {sizes[args.env_id]}"
+    changed = [
+        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
+        for k, v in saved.items()
+        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
+    ]
+    return "changed: " + ", ".join(changed)
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def env_statistics(envs: EnvPoolVector, args: Args) -> dict:
+    """The running normalisation statistics (over all envs), on the CPU."""
+    stats = {}
+    if args.norm_obs:
+        stats["obs_rms"] = envs.obs_rms.state()
+    if args.norm_reward:
+        stats["return_rms"] = envs.return_rms.state()
+    return stats
+
+
+def set_env_statistics(envs: EnvPoolVector, stats: dict) -> None:
+    for name, state in stats.items():
+        getattr(envs, name).load_state(state)
+
+
+def save_checkpoint(
+    path: Path,
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    env_stats: dict,
+    args: Args,
+    global_step: int,
+    iteration: int,
+) -> None:
+    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
+    statistics of every env (env_statistics)."""
+    state = {
+        "script": SCRIPT,
+        "args": dataclasses.asdict(args),
+        "agent": agent.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "env_statistics": env_stats,
+        "rng": {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
+        },
+        "global_step": global_step,
+        "iteration": iteration,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: EnvPoolVector) -> None:
+    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
+    agent.load_state_dict(state["agent"])
+    set_env_statistics(envs, state["env_statistics"])
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        random.setstate(state["rng"]["python"])
+        np.random.set_state(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if torch.cuda.is_initialized():  # the run uses a GPU
+            restore_cuda_rng(state["rng"])
+
+
+def restore_cuda_rng(rng: dict) -> None:
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
+    else:
+        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
+
+
+def seed_from_state(cpu_state: torch.Tensor) -> int:
+    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
+    CPU generator is left as it is."""
+    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
+
+
+def load_checkpoint(path: str) -> tuple[Path, dict]:
+    """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
+    p = Path(path)
+    if p.is_dir():
+        p = next((p / name for name in ("checkpoint.pt", "model.pt") if (p / name).exists()), p / "checkpoint.pt")
+    if not p.is_file():
+        raise UsageError(f"--resume {path}: no checkpoint found")
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or state.get("script") != SCRIPT:
+        other = state.get("script") if isinstance(state, dict) else None
+        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    return p, state
+
+
+# ---------------------------------------------------------------- runs
+
+
+def select_device(args: Args) -> torch.device:
+    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
+    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
+    graph capture at every step) in a run that does not use it."""
+    if not args.cuda:
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        return torch.device("cpu")
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if "--cuda" in sys.argv:
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
+    return torch.device("cpu")
+
+
+def new_run_name(args: Args) -> str:
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder."""
+    stamp = int(time.time())
+    while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
+        stamp += 1
+    return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+
+
+class StopRequest:
+    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
+
+    A second signal a second or more later stops at once; one sooner is the same request delivered twice
+    (a launcher such as `uv run` forwards the signal that the process group already received).
+    """
+
+    def __init__(self, checkpoint_path: Path):
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
+    def _handle(self, signum, frame):
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
+                file=sys.stderr,
+                flush=True,
+            )
+        elif time.monotonic() - self.requested_at > 1.0:
+            if self.checkpoint_path.exists():
+                raise KeyboardInterrupt(f"the last checkpoint written, {self.checkpoint_path}, is kept")
+            raise KeyboardInterrupt("no checkpoint had been written yet: there is nothing to resume")
+
+
+class Progress:
+    """A progress bar on a terminal, otherwise one plain line every log_every steps; also measures the SPS.
+
+    The SPS counts from the end of the first iteration of this invocation, which includes torch.compile's
+    compilation: it is the speed of training, not of start-up.
+    """
+
+    def __init__(self, args: Args, num_iterations: int, global_step: int):
+        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
+        self.returns = collections.deque(maxlen=20)
+        self.start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.announced = False  # the expected time has been printed
+        self.bar = None
+        if args.progress:
+            self.bar = tqdm(
+                total=self.total_steps,
+                initial=global_step,
+                unit="step",
+                dynamic_ncols=True,
+                file=sys.stdout,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
+            )
+
+    def print(self, message: str) -> None:
+        if self.bar is not None:
+            self.bar.write(message)
+        else:
+            print(message, flush=True)
+
+    def episode(self, episodic_return: float) -> None:
+        self.returns.append(episodic_return)
+
+    def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
+        """The end of an iteration, shown if show; returns the SPS so far if shown (None after the first iteration)."""
+        now, sps, eta = time.time(), None, "n/a"
+        if self.start is None:
+            self.start = (now, global_step)
+        elif show:
+            sps = int((global_step - self.start[1]) / (now - self.start[0]))
+            eta = str(datetime.timedelta(seconds=(self.total_steps - global_step) // max(sps, 1)))
+            if not self.announced and global_step < self.total_steps:
+                self.announced = True
+                self.print(f"{sps} SPS: about {eta} for the remaining {self.total_steps - global_step:,} steps")
+        if not show:
+            return None
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        if self.bar is not None:
+            self.bar.update(global_step - self.bar.n)
+            self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        else:
+            print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}",
+                flush=True,
+            )
+        return sps
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def reached(every: int, global_step: int, steps: int) -> bool:
+    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): logs and
+    checkpoints are paced in steps, whatever the number of steps an iteration takes."""
+    return every > 0 and global_step // every > (global_step - steps) // every
+
+
+def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
+    """One line before training: what runs, where its logs go, and how."""
+    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
+    batch_size = args.num_envs * args.num_steps
+    iterations = args.total_timesteps // batch_size
+    steps = f"{iterations * batch_size:,} steps"
+    if iterations * batch_size != args.total_timesteps:
+        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
+    print(
+        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
+        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
+        f"compile {'on' if compiled else 'off'}",
+        flush=True,
+    )
+    if checkpoint is not None:
+        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
+
+
+def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
+
+    A resumed run continues the line from the learning rate of its last iteration, so a larger
+    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
+    """
+    start_iteration, start_lr = 1, args.learning_rate
+    if checkpoint is not None and checkpoint["iteration"] > 0:
+        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
+    # a partial, not a lambda: it can be sent to another process
+    return functools.partial(linear_lr, start_lr, start_iteration, num_iterations)
+
+
+def linear_lr(start_lr: float, start_iteration: int, num_iterations: int, iteration: int) -> float:
+    """The line from start_lr at start_iteration to 0 just after num_iterations, at iteration."""
+    return start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
+
+
+def explained_variance(batch: Batch) -> float:
+    """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
+    var_returns = float(batch.returns.var(unbiased=False))
+    return math.nan if var_returns == 0 else 1 - float((batch.returns - batch.values).var(unbiased=False)) / var_returns
+
+
+# ---------------------------------------------------------------- evaluation
+
+
+class Policy:
+    """A trained policy, for use in Python: numpy observations in (one, or a batch), numpy actions out.
+
+    Acts as the evaluation does: observations normalised with the run's statistics, frozen, and the network
+    in eval mode (no dropout); deterministic=True takes the Gaussian mean, False samples around it. Actions are
+    clipped to the env's action box. load_policy reads one from a run.
+    """
+
+    def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
+        self.agent, self.device = agent.eval(), device
+        rms = env_stats["obs_rms"] if args.norm_obs else None
+        self.obs_mean = None if rms is None else rms["mean"].numpy()
+        self.obs_std = None if rms is None else np.sqrt(rms["var"].numpy() + 1e-8)
+        self.action_space = task_spaces(args.env_id)[1]
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        batch = obs.reshape(-1, obs.shape[-1])
+        if self.obs_mean is not None:  # what EnvPoolVector's normalisation computes
+            batch = (batch - self.obs_mean) / self.obs_std
+        with torch.inference_mode():
+            x = torch.as_tensor(batch, dtype=torch.float32, device=self.device)
+            action = self.agent.actor_mean(x) if deterministic else self.agent.act(x)[0]
+        action = np.clip(action.cpu().numpy(), self.action_space.low, self.action_space.high)
+        return action.reshape(obs.shape[:-1] + action.shape[-1:])
+
+
+def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
+    refused with the error of the command line, as a UsageError)."""
+    _, state = load_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(Args)}
+    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
+    obs_space, action_space = task_spaces(args.env_id)
+    agent = Agent(obs_space.shape[0], action_space.shape[0], args).to(device)
+    agent.load_state_dict(state["agent"])
+    return Policy(agent, args, state["env_statistics"], torch.device(device))
+
+
+def evaluate(policy: Policy, args: Args) -> list[float]:
+    """Returns of eval_episodes deterministic episodes of policy: the first episode of each of eval_episodes
+    envs, stepped together, on raw observations (the policy normalises them)."""
+    env = make_pool(args.env_id, args.eval_episodes, args.seed + 10_000, args.env_threads or 1)
+    returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, dtype=bool)
+    obs, _ = env.reset()
+    while running.any():
+        obs, reward, terminated, truncated, _ = env.step(policy(obs))
+        returns += np.where(running, reward, 0.0)
+        running &= ~(terminated | truncated)
+    return returns.tolist()
+
+
+def save_and_evaluate(
+    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
+) -> None:
+    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
+    if args.save_model:
+        torch.save(
+            {
+                "script": SCRIPT,
+                "args": dataclasses.asdict(args),
+                "agent": agent.state_dict(),
+                "env_statistics": env_stats,
+                "global_step": global_step,
+            },
+            run_dir / "model.pt",
+        )
+        print(f"model saved to {run_dir / 'model.pt'}")
+    if args.eval_episodes:
+        run_evaluation(Policy(agent, args, env_stats, device), args, run_name, run_dir, global_step)
+
+
+def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, global_step: int) -> None:
+    if not args.eval_episodes:
+        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
+    returns = evaluate(policy, args)
+    # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
+    with SummaryWriter(str(run_dir)) as writer:
+        for episodic_return in returns:
+            writer.add_scalar("eval/episodic_return", episodic_return, global_step)
+    print(
+        f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
+        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
+    )
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main(parse_args()))
+    except UsageError as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except Diverged as e:
+        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
+        sys.exit(3)
+    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+        print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
+        sys.exit(130)
