@@ -10,7 +10,8 @@ defaults, one env), then each script (`vsop_envpool.py`, `ppo_envpool.py`) with 
 `--repeats` times. The baseline runs again before every N, so that each point has a baseline measured
 minutes apart at most, under the same load: its ratio is to that run (the table gives the median of the
 ratios over repeats). Every run is a short run of fixed length, in a temporary folder of its own:
-`--steps` env steps, at least `--min-iterations` whole iterations, rounded up to whole iterations.
+`--steps` env steps, at least `--min-iterations` logged iterations (a script logs its SPS and phases every
+`--log-every` steps, its default), rounded up to whole iterations.
 
 The minibatch size stays the script's default one (batch / num_minibatches at the default envs: 320 steps
 for VSOP, 640 for PPO) as N shrinks, so every point does the same number of gradient steps per env step;
@@ -67,13 +68,15 @@ COLUMNS = ["env_id", "script", "num_envs", "repeat", "total_timesteps", "sps", "
 
 def point_flags(defaults, num_envs: int, steps: int, min_iterations: int) -> list[str]:
     """The flags of one run of a script with `num_envs` envs: its default minibatch size (one minibatch if the
-    batch is smaller) and --total-timesteps of at least `steps` and `min_iterations` whole iterations."""
+    batch is smaller) and --total-timesteps of at least `steps` steps and `min_iterations` logged iterations (a
+    script logs the first iteration that reaches each multiple of --log-every steps), in whole iterations."""
     batch = num_envs * defaults.num_steps
     minibatch = defaults.num_envs * defaults.num_steps // defaults.num_minibatches
     minibatches = max(1, batch // minibatch) if batch % minibatch == 0 or batch < minibatch else None
     if minibatches is None:
         raise UsageError(f"{num_envs} envs x {defaults.num_steps} steps is no multiple of the minibatch {minibatch}")
-    iterations = max(min_iterations, -(-steps // batch))
+    logged_every = -(-defaults.log_every // batch)  # iterations
+    iterations = max(min_iterations * logged_every, -(-steps // batch))
     return [
         "--num-envs",
         str(num_envs),
@@ -230,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scripts", nargs="+", default=["vsop_envpool.py", "ppo_envpool.py"])
     p.add_argument("--baseline", default="vsop_continuous.py", help="run with its defaults and one env")
     p.add_argument("--steps", type=int, default=40960, help="env steps per run, at least (whole iterations)")
-    p.add_argument("--min-iterations", type=int, default=3, help="whole iterations per run, at least (2 or more)")
+    p.add_argument("--min-iterations", type=int, default=3, help="logged iterations per run, at least (3 or more)")
     p.add_argument("--repeats", type=int, default=1, help="runs of every point (medians reported)")
     p.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads per child; 0: library default")
     p.add_argument("--timeout", type=float, default=None, help="seconds before a child is stopped")
@@ -241,8 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     check_extra_args(extra)
     if min(args.num_envs) < 1 or args.steps < 1 or args.repeats < 1 or args.threads < 0:
         raise UsageError("--num-envs, --steps and --repeats must be positive, --threads 0 or more")
-    if args.min_iterations < 2:
-        raise UsageError("--min-iterations must be at least 2: SPS is measured from the end of the first")
+    if args.min_iterations < 3:
+        raise UsageError("--min-iterations must be at least 3: the scripts log SPS from the second iteration on")
     out = Path(args.out_dir)
     files = [out / "scaling.csv", out / "scaling.md"] + ([] if args.no_plot else [out / "scaling.png"])
     if not args.overwrite:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import sys
 import textwrap
 from pathlib import Path
@@ -29,6 +30,7 @@ STANDIN = textwrap.dedent(
         num_envs: int = 64
         num_steps: int = 10
         num_minibatches: int = 2
+        log_every: int = 1
         speed: float = SPEED
 
     if __name__ == "__main__":
@@ -69,6 +71,9 @@ def test_point_flags_keep_the_minibatch_size_and_whole_iterations(folder):
     ]  # fmt: skip
     with pytest.raises(scaling.UsageError, match="no multiple of the minibatch 320"):
         scaling.point_flags(defaults, 48, 1000, 3)
+    # a script that logs every 256 steps: 3 logged iterations of 20 steps are 3 x 13 iterations
+    logged = dataclasses.replace(defaults, log_every=256, num_steps=10)
+    assert scaling.point_flags(logged, 2, 100, 3)[-1] == str(3 * 13 * 20)
 
 
 def test_a_point_reads_the_sps_and_the_phases_of_its_run(folder):
