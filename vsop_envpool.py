@@ -406,9 +406,8 @@ def collect_rollout(
     rewards, dones = torch.zeros((T, E), device=device), torch.zeros((T, E), device=device)
     next_obs = torch.empty((E, envs.obs_dim), device=device)
     count = torch.zeros(E, dtype=torch.long, device=device)  # transitions so far of each env
-    step = 0
+    step, env_seconds, start = 0, 0.0, time.perf_counter()
     while bool((count < T).any()):
-        start = time.perf_counter()
         current = envs.obs
         action, mean = agent.act(current)
         # record before stepping: the step replaces envs.obs and envs.resetting
@@ -418,7 +417,7 @@ def collect_rollout(
         action_np = action.cpu().numpy()
         stepped = time.perf_counter()
         reward, done, episodes = envs.step(action_np)
-        timings["env"] += time.perf_counter() - stepped
+        env_seconds += time.perf_counter() - stepped
         rewards[rows, record], dones[rows, record] = reward[record], done[record].float()
         count[record] += 1
         full = record[count[record] == T]
@@ -426,8 +425,8 @@ def collect_rollout(
         for episodic_return, length in episodes:
             on_episode(step, episodic_return, length)
         step += 1
-        timings["act"] += time.perf_counter() - start
-    timings["act"] -= timings["env"]
+    timings["env"] += env_seconds
+    timings["act"] += time.perf_counter() - start - env_seconds
     # log-probabilities under the policy each action was sampled from, computed once for the whole rollout
     logprobs = gaussian_log_prob(actions, means, agent.actor_logstd)
     return Batch(obs, actions, logprobs, rewards, dones, next_obs)

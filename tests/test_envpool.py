@@ -88,6 +88,7 @@ def test_dpo_loss_is_dpo_continuous_s():
     ],
 )
 def test_an_id_that_is_no_mujoco_task_is_refused(algo, env_id, message):
+    """README, "Differences from the authors' code", `*_envpool.py`, physics: EnvPool's Gymnasium MuJoCo tasks."""
     with pytest.raises(scripts[algo].UsageError, match=message):
         scripts[algo].validate_args(make_args(scripts[algo], env_id=env_id))
 
@@ -133,6 +134,8 @@ def test_gae_in_torch_hand_computed_with_a_done_in_the_middle():
 
 
 def test_no_reset_step_enters_the_batch_and_episodes_are_raw():
+    """README, "Differences from the authors' code", `*_envpool.py`: the rows "reset steps", "episodes logged" and
+    "action clipping"."""
     lengths = [2, 3, 5]
     fake = FakeMujoco(lengths)
     args = make_args(num_envs=3, num_steps=4, norm_obs=False, norm_reward=True, width=8)
