@@ -854,9 +854,7 @@ class EnvPoolVector:
         return reward.float(), done, episodes
 
     def close(self) -> None:
-        close = getattr(self.env, "close", None)
-        if close is not None:
-            close()
+        self.env.close()
 
 
 def make_pool(env_id: str, num_envs: int, seed: int, num_threads: int):
@@ -1231,6 +1229,7 @@ def evaluate(policy: Policy, args: Args) -> list[float]:
         obs, reward, terminated, truncated, _ = env.step(policy(obs))
         returns += np.where(running, reward, 0.0)
         running &= ~(terminated | truncated)
+    env.close()
     return returns.tolist()
 
 
