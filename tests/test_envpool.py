@@ -271,3 +271,15 @@ def test_a_run_extended_by_resume_continues_its_steps(hopper_run):
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert (state["global_step"], state["iteration"]) == (96, 3)
     assert state["env_statistics"]["obs_rms"]["count"] > 96  # the statistics went on from the saved ones
+
+
+@pytest.mark.parametrize("hopper_run", ["ppo"], indirect=True)
+def test_another_script_s_run_is_refused_and_another_task_is_named(hopper_run):
+    _, _, _, run_dir, folder = hopper_run
+    with pytest.raises(vsop.UsageError, match="a checkpoint of ppo_envpool, not of vsop_envpool"):
+        vsop.load_policy(str(run_dir))
+    ppo = scripts["ppo"]
+    obs_space, action_space = ppo.task_spaces("Ant-v4")
+    sizes = f"observations {obs_space.shape[0]}, actions {action_space.shape[0]}"
+    with pytest.raises(ppo.UsageError, match=f"the run's Hopper-v4 has observations 11, actions 3; Ant-v4 has {sizes}"):
+        run_in_process(ppo, ["--resume", str(run_dir), "--env-id", "Ant-v4", "--total-timesteps", "96"], folder)
