@@ -22,7 +22,8 @@ over the wall time between their `charts/SPS` points (start-up, compilation and 
 out). Where the time goes: the EnvPool scripts log, per iteration, the seconds of EnvPool's step (`env`),
 of acting (the forward pass and the rollout's bookkeeping, `act`), of the values and GAE (`values`) and of
 the update (`update`) under `time/`; the table and the plot give each as seconds per 1,000 env steps (the
-median over the iterations after the first).
+median over the logged iterations after the first), and as `other` the rest of 1,000 / SPS: the loop's
+logging and checks, and the scripts' own start of each iteration.
 
 Writes OUT_DIR/scaling.csv (one row per run), OUT_DIR/scaling.md (the table) and OUT_DIR/scaling.png (SPS
 against N, and the breakdown; `benchmark` extra, matplotlib), refusing to overwrite them without
@@ -60,9 +61,10 @@ from benchmark.common import (
 )
 from benchmark.sps import MeasureError, sps_from_run
 
-PHASES = ("env", "act", "values", "update")
+PHASES = ("env", "act", "values", "update")  # logged by the scripts as time/{phase}
+SHOWN = PHASES + ("other",)  # other: the rest of 1,000 / SPS (logging, checks, start of the loop)
 COLUMNS = ["env_id", "script", "num_envs", "repeat", "total_timesteps", "sps", "baseline_sps", "ratio"] + [
-    f"{phase}_s_per_1k" for phase in PHASES
+    f"{phase}_s_per_1k" for phase in SHOWN
 ]
 
 
@@ -87,8 +89,11 @@ def point_flags(defaults, num_envs: int, steps: int, min_iterations: int) -> lis
     ]
 
 
-def run_point(script: Path, flags: list[str], env_id: str, extra: list[str], threads: int, timeout: float | None):
-    """One run: (SPS, {phase: median seconds per 1,000 steps}, the phases empty where the script logs none)."""
+def run_point(
+    script: Path, flags: list[str], batch: int, env_id: str, extra: list[str], threads: int, timeout: float | None
+):
+    """One run of iterations of `batch` steps: (SPS, {phase: the median over its logged iterations, the first
+    aside, of the phase's seconds per 1,000 steps}); no phases where the script logs none."""
     cmd = [sys.executable, str(script), "--env-id", env_id, "--exp-name", "scaling", "--checkpoint-every", "0"]
     cmd += flags + extra
     with tempfile.TemporaryDirectory(prefix="scaling-") as tmp:
@@ -107,12 +112,13 @@ def run_point(script: Path, flags: list[str], env_id: str, extra: list[str], thr
         sps, _ = sps_from_run(run_dir)
         tags = tuple(f"time/{phase}" for phase in PHASES)
         logged = load_scalars(run_dir, tags + (SPS_TAG,))
-        steps = logged[SPS_TAG][1][0] - logged[SPS_TAG][0][0]  # the steps between two logged iterations
         phases = {}
         for phase, tag in zip(PHASES, tags):
             values = [v for _, _, v in logged.get(tag, [])][1:]  # the first iteration includes compilation
             if values:
-                phases[phase] = 1000 * statistics.median(values) / steps
+                phases[phase] = 1000 * statistics.median(values) / batch
+        if phases:
+            phases["other"] = max(0.0, 1000 / sps - sum(phases.values()))
         return sps, phases
 
 
@@ -122,16 +128,18 @@ def measure(args, extra: list[str]) -> list[dict]:
     defaults = {s: import_script(s, f"scaling_{s.stem}").Args() for s in scripts}
     base_defaults = import_script(baseline, f"scaling_{baseline.stem}").Args()
     base_flags = point_flags(base_defaults, 1, args.steps, args.min_iterations)
+    base_batch = base_defaults.num_steps
     rows = []
     for repeat in range(1, args.repeats + 1):
         for env_id in args.env_ids:
             for n in args.num_envs:
                 t0 = time.time()
-                base_sps, _ = run_point(baseline, base_flags, env_id, extra, args.threads, args.timeout)
+                base_sps, _ = run_point(baseline, base_flags, base_batch, env_id, extra, args.threads, args.timeout)
                 print(f"repeat {repeat}, {env_id}: {baseline.name} (1 env) {base_sps:.0f} SPS", file=sys.stderr)
                 for script in scripts:
                     flags = point_flags(defaults[script], n, args.steps, args.min_iterations)
-                    sps, phases = run_point(script, flags, env_id, extra, args.threads, args.timeout)
+                    batch = n * defaults[script].num_steps
+                    sps, phases = run_point(script, flags, batch, env_id, extra, args.threads, args.timeout)
                     rows.append(
                         {
                             "env_id": env_id,
@@ -143,7 +151,7 @@ def measure(args, extra: list[str]) -> list[dict]:
                             "baseline_sps": round(base_sps, 1),
                             "ratio": round(sps / base_sps, 3),
                         }
-                        | {f"{p}_s_per_1k": round(phases[p], 4) if p in phases else "" for p in PHASES}
+                        | {f"{p}_s_per_1k": round(phases[p], 4) if p in phases else "" for p in SHOWN}
                     )
                     print(f"  {script.name} x {n} envs: {sps:.0f} SPS ({sps / base_sps:.2f}x)", file=sys.stderr)
                 print(f"  ({time.time() - t0:.0f}s)", file=sys.stderr, flush=True)
@@ -164,13 +172,13 @@ def median_of(rows: list[dict], key: str) -> float | None:
 
 
 def format_table(rows: list[dict], baseline: str) -> str:
-    phases = " | ".join(f"{p} s/1k" for p in PHASES)
+    phases = " | ".join(f"{p} s/1k" for p in SHOWN)
     lines = [
         f"| env | script | envs | median SPS | median ratio to `{baseline}` (1 env) | {phases} |",
-        "|---|---|---:|---:|---:|" + "---:|" * len(PHASES),
+        "|---|---|---:|---:|---:|" + "---:|" * len(SHOWN),
     ]
     for (env_id, script, n), group in groups(rows).items():
-        shares = [median_of(group, f"{p}_s_per_1k") for p in PHASES]
+        shares = [median_of(group, f"{p}_s_per_1k") for p in SHOWN]
         cells = " | ".join("" if s is None else f"{s:.3f}" for s in shares)
         sps, ratio = median_of(group, "sps"), median_of(group, "ratio")
         lines.append(f"| {env_id} | `{script}` | {n} | {sps:.0f} | {ratio:.2f} | {cells} |")
@@ -201,7 +209,7 @@ def plot(rows: list[dict], baseline: str, path: Path) -> None:
         width = 0.8 / len(scripts)
         for i, script in enumerate(scripts):
             bottom = [0.0] * len(counts)
-            for j, phase in enumerate(PHASES):
+            for j, phase in enumerate(SHOWN):
                 seconds = [median_of(by_key[(env_id, script, n)], f"{phase}_s_per_1k") or 0.0 for n in counts]
                 xs = [k + (i - (len(scripts) - 1) / 2) * width for k in range(len(counts))]
                 time_ax.bar(

@@ -79,21 +79,22 @@ def test_point_flags_keep_the_minibatch_size_and_whole_iterations(folder):
 def test_a_point_reads_the_sps_and_the_phases_of_its_run(folder):
     order = folder / "order.txt"
     flags = ["--num-envs", "32", "--num-minibatches", "2", "--total-timesteps", "1280"]
-    sps, phases = scaling.run_point(folder / "fast.py", flags, "Toy-v0", ["--order-file", str(order)], 1, 60)
+    sps, phases = scaling.run_point(folder / "fast.py", flags, 320, "Toy-v0", ["--order-file", str(order)], 1, 60)
     assert order.read_text().split() == ["fast.py", "Toy-v0", "32", "2", "1280"]
     # 4 iterations of 320 steps 0.05 s apart: 960 steps in 0.15 s; a quarter and a half of each iteration,
-    # per 1,000 steps, and no time/act or time/values logged
+    # per 1,000 steps, no time/act or time/values logged, and the rest of 1,000 / SPS as other
     assert sps == pytest.approx(6400)
-    assert phases == pytest.approx({"env": 1000 / 6400 / 4, "update": 1000 / 6400 / 2})
+    assert phases == pytest.approx({"env": 1000 / 6400 / 4, "update": 1000 / 6400 / 2, "other": 1000 / 6400 / 4})
 
 
 def test_interleaved_points_ratios_and_files(folder, monkeypatch, capsys):
     turns = []
 
-    def fake_point(script, flags, env_id, extra, threads, timeout):
+    def fake_point(script, flags, batch, env_id, extra, threads, timeout):
         """SPS 100 per env for base.py, 200 per env for fast.py; env steps a quarter of the time."""
         n = int(flags[flags.index("--num-envs") + 1])
         turns.append((script.name, env_id, n))
+        assert batch == n * 10
         sps = 100.0 * n * (2 if script.name == "fast.py" else 1)
         return sps, {"env": 250 / sps}
 
@@ -114,7 +115,7 @@ def test_interleaved_points_ratios_and_files(folder, monkeypatch, capsys):
     ]
     assert rows[1]["total_timesteps"] == "960" and rows[1]["update_s_per_1k"] == ""  # 3 iterations at least
     table = (folder / "out" / "scaling.md").read_text()
-    assert "| Toy-v0 | `fast.py` | 32 | 6400 | 64.00 | 0.039 |  |  |  |" in table
+    assert "| Toy-v0 | `fast.py` | 32 | 6400 | 64.00 | 0.039 |  |  |  |  |" in table
     assert (folder / "out" / "scaling.png").stat().st_size > 0
     assert table in capsys.readouterr().out
     # a second measurement into the same folder is refused
