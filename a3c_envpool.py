@@ -939,7 +939,7 @@ def save_checkpoint(
     iteration: int,
 ) -> None:
     """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
-    statistics of every env (env_statistics)."""
+    statistics over all envs (env_statistics)."""
     state = {
         "script": SCRIPT,
         "args": dataclasses.asdict(args),
@@ -1015,7 +1015,7 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
 
 
 def select_device(args: Args) -> torch.device:
-    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
+    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and EnvPool's threads, before
     anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
     graph capture at every step) in a run that does not use it."""
     if not args.cuda:
