@@ -1077,11 +1077,12 @@ def select_device(args: Args) -> torch.device:
 
 
 def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder."""
-    stamp = int(time.time())
-    while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; a "/" of the env id is
+    "_" (MinAtar_Breakout-v1__...), so that every run folder sits in runs/ itself."""
+    env_id, stamp = args.env_id.replace("/", "_"), int(time.time())
+    while Path("runs", f"{env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
         stamp += 1
-    return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+    return f"{env_id}__{args.exp_name}__{args.seed}__{stamp}"
 
 
 class StopRequest:
