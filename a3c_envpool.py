@@ -64,10 +64,11 @@ class Args:
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
     """use CUDA when it is available"""
-    torch_threads: int = 1
-    """CPU threads for torch; one is fastest for these small networks"""
-    env_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, the cores torch leaves free)")] = 0
-    """EnvPool's worker threads; 0: one per core less --torch-threads on the CPU (at least 1), one per core on CUDA"""
+    torch_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, one per core)")] = 0
+    """CPU threads for torch; 0: one per core (the rollout alternates between torch and EnvPool, so each can
+    have every core)"""
+    env_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, one per core)")] = 0
+    """EnvPool's worker threads; 0: one per core"""
     compile: bool = True
     """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
     track: bool = False
@@ -466,7 +467,7 @@ def main(args: Args) -> int:
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
+    torch.set_num_threads(args.torch_threads or cores())
     device = select_device(args)
     start_iteration = checkpoint["iteration"] + 1 if checkpoint is not None else 1
     # a resumed run's envs start from a fresh reset, under seeds of their own
@@ -710,7 +711,6 @@ def validate_args(args: Args) -> None:
         "num_minibatches",
         "update_epochs",
         "width",
-        "torch_threads",
     ):
         if getattr(args, name) <= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -737,8 +737,9 @@ def validate_args(args: Args) -> None:
         raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
-    if args.env_threads < 0:
-        raise UsageError(f"--env-threads must not be negative, got {args.env_threads}")
+    for name in ("torch_threads", "env_threads"):
+        if getattr(args, name) < 0:
+            raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     validate_algorithm_args(args)
     if args.env_id not in MUJOCO_TASKS:
         close = difflib.get_close_matches(args.env_id, MUJOCO_TASKS, n=3)
@@ -871,19 +872,21 @@ def make_pool(env_id: str, num_envs: int, seed: int, num_threads: int):
         raise UsageError(f"cannot make environment {env_id!r}: {type(e).__name__}: {e}") from None
 
 
-def env_threads(args: Args, device: torch.device) -> int:
-    """EnvPool's worker threads: --env-threads, or by default the cores that torch's threads leave free on the
-    CPU (at least one) and every core on CUDA. The rollout alternates between the forward pass and the envs'
-    step, so the two never run at once; on the CPU they share the cores."""
-    if args.env_threads:
-        return args.env_threads
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return cores if device.type == "cuda" else max(1, cores - args.torch_threads)
+def cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def env_threads(args: Args) -> int:
+    """EnvPool's worker threads: --env-threads, or by default one per core. The rollout alternates between the
+    forward pass and the envs' step, so the two never run at once, and each can have every core (measured on 2
+    cores, README "Threads")."""
+    return args.env_threads or cores()
 
 
 def make_envs(args: Args, device: torch.device, seed: int) -> EnvPoolVector:
     """The training envs: num_envs envs of the task, env i seeded with seed + i."""
-    env = make_pool(args.env_id, args.num_envs, seed, env_threads(args, device))
+    env = make_pool(args.env_id, args.num_envs, seed, env_threads(args))
     return EnvPoolVector(env, args.num_envs, args, device)
 
 

@@ -3,6 +3,7 @@ VSOP loss, the rollout over EnvPool's reset steps, the normalisation over all en
 
 import dataclasses
 import inspect
+import os
 
 import numpy as np
 import pytest
@@ -72,6 +73,19 @@ def test_each_script_s_config_holds_its_defaults(algo):
     assert {key: getattr(defaults, key) for key in values} == values
     assert set(TABLE_6_FIELDS) <= set(values)
     script.validate_args(dataclasses.replace(defaults, **values))
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_torch_and_envpool_each_get_every_core_by_default(algo):
+    """README "Threads": the rollout alternates between the two, so each takes every core (measured faster on
+    2 cores than one each); a negative count is refused."""
+    script = scripts[algo]
+    a = script.Args()
+    assert (a.torch_threads, a.env_threads) == (0, 0)
+    assert script.env_threads(a) == script.cores() == len(os.sched_getaffinity(0))
+    assert script.env_threads(dataclasses.replace(a, env_threads=3)) == 3
+    with pytest.raises(script.UsageError, match="--torch-threads must not be negative, got -1"):
+        script.validate_args(make_args(script, torch_threads=-1))
 
 
 def test_dpo_loss_is_dpo_continuous_s():
