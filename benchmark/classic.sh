@@ -17,7 +17,7 @@
 # then export the finished runs (small CSVs, to keep) and report them:
 #   uv run python benchmark/export.py grids/classic/runs --out benchmark/results/classic/runs
 #   uv run python benchmark/report.py benchmark/results/classic/runs --out benchmark/results/classic \
-#       --exp-names vsop dpo ppo a3c --rank-scores --overwrite
+#       --exp-names vsop dpo ppo a3c --rank-scores --curve-ci 0.68 --overwrite
 #
 # Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command started
 # again continues them and skips the finished ones, and on any machine it skips the runs already
