@@ -239,6 +239,8 @@ RUN = [
     "64",
     "--no-compile",
     "--no-cuda",
+    "--torch-threads",
+    "1",
     "--env-threads",
     "1",
     "--log-every",
