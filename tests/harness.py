@@ -7,7 +7,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,16 +46,14 @@ def run_script(name: str, *args: str, cwd: Path, timeout: float = 300, **kwargs)
 
 def run_in_process(module, argv: list[str], folder) -> int:
     """module.main(module.parse_args(argv)) in this process, its runs/ in folder: no start-up of a process of its
-    own. The signal handlers that main installs, and torch's thread count that it sets, are put back afterwards
-    (a test worker that kept a run's threads would fight the other workers for the cores)."""
+    own. The signal handlers that main installs are put back afterwards."""
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    cwd, threads = os.getcwd(), torch.get_num_threads()
+    cwd = os.getcwd()
     os.chdir(folder)
     try:
         return module.main(module.parse_args(argv))
     finally:
         os.chdir(cwd)
-        torch.set_num_threads(threads)
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
 
