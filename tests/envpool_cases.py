@@ -1,0 +1,306 @@
+"""The EnvPool family (vsop_envpool.py, ppo_envpool.py, a3c_envpool.py, dpo_envpool.py): Table 6's defaults, the
+VSOP loss, the rollout over EnvPool's reset steps, the normalisation over all envs, and real runs on Hopper-v4."""
+
+import dataclasses
+import inspect
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.envpool_fakes import FakeMujoco
+from tests.harness import ROOT, load_script, run_in_process, run_script, scalars
+
+ALGORITHMS = ("vsop", "ppo", "a3c", "dpo")
+scripts = {algo: load_script(f"{algo}_envpool") for algo in ALGORITHMS}
+vsop = scripts["vsop"]
+
+
+def make_args(script=vsop, **overrides):
+    return dataclasses.replace(script.Args(progress=False, cuda=False), **overrides)
+
+
+# ---------------------------------------------------------------- defaults and configuration
+
+# the paper's Table 6 (Brax-MuJoCo): learning rate, envs, steps, gamma, lambda, minibatches, epochs, max grad
+# norm, width, activation, entropy coefficient (and the clip epsilon of PPO and DPO)
+TABLE_6 = {
+    "ppo": (4.5e-4, 2048, 10, 0.99, 0.714, 32, 3, 3.3, 512, "relu", 0.0),
+    "vsop": (1e-4, 2048, 10, 0.99, 1.0, 64, 2, 3.7, 512, "relu", 0.0),
+    "a3c": (7e-4, 2048, 5, 0.99, 0.97, 2, 1, 1.0, 128, "relu", 0.0),
+    "dpo": (2e-4, 2048, 10, 0.99, 0.942, 32, 6, 0.4, 512, "relu", 0.0),
+}
+TABLE_6_FIELDS = (
+    "learning_rate",
+    "num_envs",
+    "num_steps",
+    "gamma",
+    "gae_lambda",
+    "num_minibatches",
+    "update_epochs",
+    "max_grad_norm",
+    "width",
+    "activation",
+    "ent_coef",
+)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_defaults_are_table_6_and_the_authors_brax_scripts(algo):
+    a = scripts[algo].Args()
+    assert tuple(getattr(a, name) for name in TABLE_6_FIELDS) == TABLE_6[algo]
+    # what Table 6 leaves out, as the authors' *_mujoco_jax.py: 5e7 steps, Adam with eps 1e-5, LR annealing,
+    # observation and reward normalisation
+    assert (a.total_timesteps, a.adam_eps, a.anneal_lr) == (50_000_000, 1e-5, True)
+    assert a.norm_obs and a.norm_reward
+    if algo in ("ppo", "dpo"):
+        assert a.clip_coef == 0.2 and a.norm_adv
+        assert a.clip_vloss == (algo == "ppo")  # tune_dpo_mujoco.py: CLIP_VLOSS False
+    # their VSOP and A3C weigh mean((V - R)^2) by 0.5: 1.0 on these scripts' 0.5 * mean((V - R)^2)
+    assert a.vf_coef == {"vsop": 1.0, "a3c": 1.0, "ppo": 0.5, "dpo": 0.5}[algo]
+    if algo == "vsop":  # their Brax VSOP: no dropout, no spectral normalisation, plain Adam
+        assert (a.dropout_rate, a.spectral_norm, a.num_weight_decay) == (0.0, False, float("inf"))
+    if algo == "a3c":  # their Brax A3C is synchronous, with Adam
+        assert a.optimizer == "adam"
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_each_script_s_config_holds_its_defaults(algo):
+    script = scripts[algo]
+    values = script.load_config(str(ROOT / "configs" / "envpool" / f"{algo}.toml"))
+    defaults = script.Args()
+    assert {key: getattr(defaults, key) for key in values} == values
+    assert set(TABLE_6_FIELDS) <= set(values)
+    script.validate_args(dataclasses.replace(defaults, **values))
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_torch_and_envpool_each_get_every_core_by_default(algo):
+    """README "Threads": the rollout alternates between the two, so each takes every core (measured faster on
+    2 cores than one each); a negative count is refused."""
+    script = scripts[algo]
+    a = script.Args()
+    assert (a.torch_threads, a.env_threads) == (0, 0)
+    assert script.env_threads(a) == script.cores() == len(os.sched_getaffinity(0))
+    assert script.env_threads(dataclasses.replace(a, env_threads=3)) == 3
+    with pytest.raises(script.UsageError, match="--torch-threads must not be negative, got -1"):
+        script.validate_args(make_args(script, torch_threads=-1))
+
+
+def test_dpo_loss_is_dpo_continuous_s():
+    assert inspect.getsource(scripts["dpo"].dpo_loss) == inspect.getsource(load_script("dpo_continuous").dpo_loss)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+@pytest.mark.parametrize(
+    "env_id, message",
+    [
+        ("Hopper-v3", "'Hopper-v3' is not one of EnvPool's MuJoCo tasks; did you mean Hopper-v4"),
+        ("CartPole-v1", "'CartPole-v1' is not one of EnvPool's MuJoCo tasks; one of Ant-v4, HalfCheetah-v4"),
+        ("Pong-v5", "'Pong-v5' is not one of EnvPool's MuJoCo tasks"),
+    ],
+)
+def test_an_id_that_is_no_mujoco_task_is_refused(algo, env_id, message):
+    """README, "Differences from the authors' code", `*_envpool.py`, physics: EnvPool's Gymnasium MuJoCo tasks."""
+    with pytest.raises(scripts[algo].UsageError, match=message):
+        scripts[algo].validate_args(make_args(scripts[algo], env_id=env_id))
+
+
+def test_bad_input_is_one_line_and_exit_code_2(tmp_path):
+    result = run_script("vsop_envpool", "--env-id", "Hoper-v4", "--env-threads", "1", cwd=tmp_path, timeout=120)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        "vsop_envpool.py: error: 'Hoper-v4' is not one of EnvPool's MuJoCo tasks; did you mean Hopper-v4?"
+    ]
+    assert not (tmp_path / "runs").exists()
+
+
+# ---------------------------------------------------------------- loss
+
+
+def test_vsop_loss_weighs_log_pi_by_relu_of_the_advantage_without_a_ratio():
+    logprob = torch.tensor([-1.0, -2.0, -0.5, -3.0], requires_grad=True)
+    entropy = torch.tensor([1.0, 1.0, 2.0, 2.0])
+    value = torch.tensor([0.0, 1.0, 2.0, 3.0])
+    adv = torch.tensor([2.0, -1.0, 0.5, -4.0])
+    ret = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    loss, pg, v, ent = vsop.vsop_loss(logprob, entropy, value, adv, ret, make_args(vf_coef=1.0, ent_coef=0.1))
+    assert pg.item() == pytest.approx(-(2.0 * -1.0 + 0.5 * -0.5) / 4)  # = 0.5625: relu(A) log pi
+    assert v.item() == pytest.approx(0.5 * (1 + 0 + 1 + 4) / 4)
+    assert loss.item() == pytest.approx(0.5625 - 0.1 * 1.5 + 1.0 * 0.75)
+    pg.backward()
+    # the gradient in log pi is -relu(A) / n whatever log pi is: no probability ratio
+    assert logprob.grad.tolist() == pytest.approx([-2.0 / 4, 0.0, -0.5 / 4, 0.0])
+
+
+def test_gae_in_torch_hand_computed_with_a_done_in_the_middle():
+    rewards, values = torch.tensor([[1.0], [2.0], [3.0]]), torch.tensor([[0.5], [1.0], [1.5]])
+    dones, next_values = torch.tensor([[0.0], [1.0], [0.0]]), torch.tensor([[1.0], [0.0], [2.0]])
+    adv = vsop.gae(rewards, values, next_values, dones, gamma=0.9, lam=0.5)
+    d2 = 3.0 + 0.9 * 2.0 - 1.5
+    d1 = 2.0 - 1.0  # terminal: no bootstrap, and the lambda-return is cut
+    d0 = 1.0 + 0.9 * 1.0 - 0.5
+    assert adv[:, 0].tolist() == pytest.approx([d0 + 0.45 * d1, d1, d2])
+
+
+# ---------------------------------------------------------------- EnvPool's reset steps and normalisation
+
+
+def test_no_reset_step_enters_the_batch_and_episodes_are_raw():
+    """README, "Differences from the authors' code", `*_envpool.py`: the rows "reset steps", "episodes logged" and
+    "action clipping"."""
+    lengths = [2, 3, 5]
+    fake = FakeMujoco(lengths)
+    args = make_args(num_envs=3, num_steps=4, norm_obs=False, norm_reward=True, width=8)
+    envs = vsop.EnvPoolVector(fake, 3, args, torch.device("cpu"))
+    envs.reset()
+    agent = vsop.Agent(3, 2, args)
+    episodes, timings = [], dict.fromkeys(("env", "act"), 0.0)
+    with torch.inference_mode():
+        batch = vsop.collect_rollout(
+            agent, envs, args, torch.device("cpu"), lambda *episode: episodes.append(episode), timings
+        )
+    assert fake.reset_steps > 0
+    t, env = batch.obs[..., 0].T, batch.obs[..., 1].T
+    assert env.tolist() == [[0] * 4, [1] * 4, [2] * 4]
+    # each env's transitions in order, the step within the episode restarting at 0: no final observation (the
+    # one a reset step acts on) is among them
+    assert t.tolist() == [[0, 1, 0, 1], [0, 1, 2, 0], [0, 1, 2, 3]]
+    assert batch.dones.T.tolist() == [[0, 1, 0, 1], [0, 0, 1, 0], [0, 0, 0, 0]]
+    assert batch.next_obs[:, 0].tolist() == [2, 1, 4]  # each env's observation after its 4th transition
+    # every finished episode, with its raw return L * (1 + e) and length L (env 2's ended in a surplus step, which
+    # is stepped, and logged, but not in the batch), and the rewards of the batch scaled
+    assert sorted((round(r, 6), n) for _, r, n in episodes) == [(2.0, 2), (2.0, 2), (6.0, 3), (15.0, 5)]
+    assert not torch.allclose(batch.rewards, torch.tensor([1.0, 2.0, 3.0]).expand(4, 3))
+    assert all(np.abs(a).max() <= 1.0 for a in fake.actions)  # clipped to the action box
+    assert timings["env"] > 0 and timings["act"] > 0
+
+
+def pooled(batches: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The mean and variance of the rows of batches together with the prior (mean 0, variance 1, count 1e-4)."""
+    x = np.concatenate(batches)
+    total = 1e-4 + len(x)
+    mean = x.sum(0) / total
+    var = (1e-4 * (1.0 + mean**2) + ((x - mean) ** 2).sum(0)) / total
+    return mean, var
+
+
+def test_running_mean_std_matches_numpy_on_known_batches():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, (5, 3)), rng.normal(-1.0, 0.5, (7, 3)), np.zeros((0, 3)), rng.normal(0, 9, (2, 3))]
+    rms = vsop.RunningMeanStd((3,), torch.device("cpu"))
+    for b in batches:
+        rms.update(torch.as_tensor(b))
+    mean, var = pooled(batches)
+    assert rms.count == pytest.approx(1e-4 + 14)
+    np.testing.assert_allclose(rms.mean.numpy(), mean, rtol=1e-10)
+    np.testing.assert_allclose(rms.var.numpy(), var, rtol=1e-10)
+
+
+def test_observations_and_rewards_are_normalised_over_all_envs_as_purejaxrl():
+    fake, gamma = FakeMujoco([2, 3, 4]), 0.9
+    args = make_args(num_envs=3, gamma=gamma, norm_obs=True, norm_reward=True)
+    envs = vsop.EnvPoolVector(fake, 3, args, torch.device("cpu"))
+    envs.reset()
+    returns, discounted, resetting = [], np.zeros(3), np.zeros(3, dtype=bool)
+    for _ in range(7):
+        reward, done, _ = envs.step(np.zeros((3, 2)))
+        raw, valid, ended = np.where(resetting, 0.0, 1.0 + np.arange(3)), ~resetting, done.numpy()
+        # NormalizeVecReward's G <- G * gamma * (1 - done) + r, over the envs that made a transition
+        discounted = np.where(valid, discounted * gamma * (1 - ended) + raw, discounted)
+        returns.append(discounted[valid])
+        resetting = ended
+    # every batch of observations EnvPool returned, the first one included, updates the statistics
+    mean, var = pooled(fake.observations)
+    np.testing.assert_allclose(envs.obs_rms.mean.numpy(), mean, rtol=1e-10)
+    np.testing.assert_allclose(envs.obs_rms.var.numpy(), var, rtol=1e-10)
+    np.testing.assert_allclose(envs.obs.numpy(), (fake.observations[-1] - mean) / np.sqrt(var + 1e-8), rtol=1e-5)
+    ret_mean, ret_var = pooled([r[:, None] for r in returns])
+    assert envs.return_rms.mean.item() == pytest.approx(ret_mean[0]) and envs.return_rms.var.item() == pytest.approx(
+        ret_var[0]
+    )
+    # the last step's raw rewards (0 on a reset step), divided by that std, not clipped
+    np.testing.assert_allclose(reward.numpy(), raw / np.sqrt(ret_var[0] + 1e-8), rtol=1e-5)
+
+
+# ---------------------------------------------------------------- real runs on Hopper-v4
+
+RUN = [
+    "--env-id",
+    "Hopper-v4",
+    "--num-envs",
+    "4",
+    "--num-steps",
+    "8",
+    "--num-minibatches",
+    "4",
+    "--total-timesteps",
+    "64",
+    "--no-compile",
+    "--no-cuda",
+    "--torch-threads",
+    "1",
+    "--env-threads",
+    "1",
+    "--log-every",
+    "32",
+    "--save-model",
+    "--eval-episodes",
+    "2",
+    "--no-progress",
+]
+
+
+@pytest.fixture(scope="module", params=ALGORITHMS)
+def hopper_run(request, tmp_path_factory):
+    """One short run of each script on Hopper-v4 (4 envs x 8 steps x 2 iterations), in this process."""
+    folder = tmp_path_factory.mktemp(request.param)
+    script = scripts[request.param]
+    # in a process of its own: EnvPool's threads in this one would change the float rounding of later tests
+    code = run_script(Path(script.__file__).stem, *RUN, cwd=folder).returncode
+    (run_dir,) = (folder / "runs").iterdir()
+    return request.param, script, code, run_dir, folder
+
+
+def test_a_run_finishes_writes_its_files_and_logs_its_phases(hopper_run):
+    _, _, code, run_dir, _ = hopper_run
+    assert code == 0
+    assert (run_dir / "checkpoint.pt").is_file() and (run_dir / "model.pt").is_file()
+    logged = scalars(run_dir)
+    assert [step for step, _ in logged["losses/value_loss"]] == [32, 64]
+    assert {"time/env", "time/act", "time/values", "time/update"} <= set(logged)
+    assert len(logged["eval/episodic_return"]) == 2
+
+
+def test_load_policy_acts_in_the_action_box(hopper_run):
+    _, script, _, run_dir, _ = hopper_run
+    policy = script.load_policy(str(run_dir))
+    obs = np.random.default_rng(0).normal(size=(5, 11))
+    assert policy(obs[0]).shape == (3,) and policy(obs).shape == (5, 3)
+    assert np.abs(policy(obs, deterministic=False)).max() <= 1.0
+
+
+@pytest.mark.parametrize("hopper_run", ["vsop"], indirect=True)  # the same plumbing in every script
+def test_a_run_extended_by_resume_continues_its_steps(hopper_run):
+    _, script, _, run_dir, folder = hopper_run
+    resumed = run_script(
+        Path(script.__file__).stem, "--resume", str(run_dir), "--total-timesteps", "96", "--no-progress", cwd=folder
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert (state["global_step"], state["iteration"]) == (96, 3)
+    assert state["env_statistics"]["obs_rms"]["count"] > 96  # the statistics went on from the saved ones
+
+
+@pytest.mark.parametrize("hopper_run", ["ppo"], indirect=True)
+def test_another_script_s_run_is_refused_and_another_task_is_named(hopper_run):
+    _, _, _, run_dir, folder = hopper_run
+    with pytest.raises(vsop.UsageError, match="a checkpoint of ppo_envpool, not of vsop_envpool"):
+        vsop.load_policy(str(run_dir))
+    ppo = scripts["ppo"]
+    obs_space, action_space = ppo.task_spaces("Ant-v4")
+    sizes = f"observations {obs_space.shape[0]}, actions {action_space.shape[0]}"
+    with pytest.raises(ppo.UsageError, match=f"the run's Hopper-v4 has observations 11, actions 3; Ant-v4 has {sizes}"):
+        run_in_process(ppo, ["--resume", str(run_dir), "--env-id", "Ant-v4", "--total-timesteps", "96"], folder)
