@@ -286,6 +286,7 @@ def test_script_iteration_equals_reference_iteration(name, num_envs, compile, ov
         num_minibatches=4,
         update_epochs=5,
         learning_rate=1e-3,
+        adam_eps=1e-5,  # at 1e-8, Adam turns float noise in a near-zero gradient into whole steps of lr
         compile=compile,
         **overrides,
     )
