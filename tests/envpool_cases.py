@@ -255,11 +255,11 @@ RUN = [
 
 @pytest.fixture(scope="module", params=ALGORITHMS)
 def hopper_run(request, tmp_path_factory):
-    """One short run of each script on Hopper-v4 (4 envs x 8 steps x 2 iterations), in this process."""
+    """One short run of each script on Hopper-v4 (4 envs x 8 steps x 2 iterations), in this process (which runs
+    only this module: tests/test_envpool.py)."""
     folder = tmp_path_factory.mktemp(request.param)
     script = scripts[request.param]
-    # in a process of its own: EnvPool's threads in this one would change the float rounding of later tests
-    code = run_script(Path(script.__file__).stem, *RUN, cwd=folder).returncode
+    code = run_in_process(script, RUN, folder)
     (run_dir,) = (folder / "runs").iterdir()
     return request.param, script, code, run_dir, folder
 
