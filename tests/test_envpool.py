@@ -1,8 +1,8 @@
 """The EnvPool family's tests (tests/envpool_cases.py), in a pytest process of their own.
 
-EnvPool carries its own MuJoCo library: once it is loaded into a process, Gymnasium's MuJoCo envs in that process
-step with different float rounding, which the exact comparisons of the continuous scripts' tests notice. So the
-EnvPool tests never share a test worker with them.
+Their runs set torch's thread count and start EnvPool's thread pools, which live as long as the process; the
+exact comparisons of other tests depend on the thread count (tests/test_equivalence.py). So the EnvPool tests
+never share a test worker with them.
 """
 
 import subprocess
