@@ -2,26 +2,32 @@
 
 Usage:
     python benchmark/gpu_check.py                      # on CUDA, every script
-    python benchmark/gpu_check.py --scripts vsop_continuous.py ppo_procgen.py --out gpu_check
+    python benchmark/gpu_check.py --scripts vsop_discrete.py ppo_envpool.py --out gpu_check
     python benchmark/gpu_check.py --device cpu --quick # the CPU against itself: tests the check
 
-For each script (its own functions, imported):
+Every script of the four families: *_continuous.py and *_discrete.py (Gymnasium vector envs: Hopper-v4,
+CartPole-v1), *_procgen.py (starpilot) and *_envpool.py (Hopper-v4 on EnvPool, whose envs are made for a
+device: they normalise on it and return its tensors, so the whole batch is on the device). For each (its own
+functions, imported):
   update    one update on the CPU and on the device from the same state and the same batch (a rollout on
             the CPU), with the random draws of the update (permutations, dropout masks, RMPG's sampled
             actions) taken from the CPU generator on both sides: the losses, the gradients of the last
             minibatch and the parameters after it are compared, once with TF32 off and once with it on;
             every parameter, gradient and optimiser state must be on the device
-  rollout   a rollout on the device: every tensor of its batch on the device, values and advantages
-            finite, and the critic's values of the same observations (dropout off) as on the CPU
+  rollout   a rollout on the device (EnvPool's on envs of the device): every tensor of its batch on the
+            device, values and advantages (arrays, or EnvPool's tensors) finite, and the critic's values of
+            the same observations (dropout off) as on the CPU; the actions the rollouts sample (Gaussian,
+            categorical) are drawn on each side's own generator, as the scripts draw them
   compile   the compiled update against the eager one on the device, under the same seed
   cli       a short run of the script with the device (--cuda, or --no-cuda for the CPU) that writes a
             checkpoint, resumes it with a larger budget, and then evaluates it on the CPU (--eval-only
             --no-cuda; the ProcGen scripts have no --eval-only: the checkpoint is loaded on the CPU and its
-            policy run on a batch of observations)
+            policy run on a batch of observations); EnvPool's runs take one torch and one EnvPool thread
   sps       steps per second of rollouts and updates in this process on the device and on the CPU, one
-            after the other, uncompiled (compilation would take most of the time budget), one torch thread,
-            cuDNN deterministic as the scripts set it; for the ProcGen CNN also with cuDNN not deterministic,
-            which is what deterministic cuDNN costs
+            after the other, uncompiled (compilation would take most of the time budget), at the scripts'
+            defaults (ProcGen: 16 envs x 64 steps; EnvPool: 2048 envs and a torch and an EnvPool thread per
+            core; the others: one torch thread), cuDNN deterministic as the scripts set it; for the ProcGen
+            CNN also with cuDNN not deterministic, which is what deterministic cuDNN costs
 
 Comparisons are relative differences: |a - b| / |b| for a loss, ||a - b|| / ||b|| over all gradients, and for
 the parameters ||a - b|| over the size of the update, ||b - initial||. The tolerances (TOLERANCES) are for
@@ -51,7 +57,6 @@ import traceback
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
 import torch
 
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
@@ -60,7 +65,8 @@ if __package__ in (None, ""):  # run as a file: make the `benchmark` package imp
 from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error, refuse_overwrite
 
 ROOT = Path(__file__).resolve().parent.parent
-SCRIPTS = sorted(p.name for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
+FAMILIES = ("continuous", "discrete", "procgen", "envpool")
+SCRIPTS = sorted(p.name for family in FAMILIES for p in ROOT.glob(f"*_{family}.py"))
 CHECKS = ("update", "rollout", "compile", "cli", "sps")
 # relative differences allowed, by network and TF32 setting: (loss, gradients, parameters)
 TOLERANCES = {
@@ -97,7 +103,9 @@ def import_script(name: str):
     return module
 
 
-# ---------------------------------------------------------------- the two families, behind one interface
+# ---------------------------------------------------------------- the four families, behind one interface
+
+ENV_IDS = {"continuous": "Hopper-v4", "discrete": "CartPole-v1", "procgen": "starpilot", "envpool": "Hopper-v4"}
 
 
 @dataclasses.dataclass
@@ -106,25 +114,44 @@ class Script:
     module: object
 
     @property
+    def family(self) -> str:
+        """continuous, discrete (both on Gymnasium vector envs), procgen or envpool (the rollout as tensors)."""
+        return Path(self.name).stem.rsplit("_", 1)[1]
+
+    @property
     def procgen(self) -> bool:
-        return self.name.endswith("_procgen.py")
+        return self.family == "procgen"
+
+    @property
+    def envpool(self) -> bool:
+        return self.family == "envpool"
 
     @property
     def network(self) -> str:
         return "cnn" if self.procgen else "mlp"
 
     def args(self, **sizes):
-        """The script's defaults with small sizes (num_envs, num_steps, ...) and no compilation."""
-        base = dict(progress=False, cuda=False, compile=False, torch_threads=1)
+        """The script's defaults with small sizes (num_envs, num_steps, ...), one torch thread (and one EnvPool
+        thread) unless sizes say otherwise, and no compilation."""
+        base = dict(progress=False, cuda=False, compile=False, torch_threads=1, env_id=ENV_IDS[self.family])
         if self.procgen:
-            base.update(env_id="starpilot", test_envs=False)
-        else:
-            base.update(env_id="Hopper-v4")
-        return dataclasses.replace(self.module.Args(), **base, **sizes)
+            base.update(test_envs=False)
+        if self.envpool:
+            base.update(env_threads=1)
+        return dataclasses.replace(self.module.Args(), **{**base, **sizes})
 
-    def envs(self, args):
+    def torch_threads(self, args) -> int:
+        return args.torch_threads or self.module.cores()  # EnvPool's 0: one per core
+
+    def envs(self, args, device: torch.device):
+        """The envs, reset, and their first observation (None where the envs keep it); EnvPool's are made for
+        the device, on which they normalise and return their tensors."""
         if self.procgen:
             envs = self.module.make_envs(args, args.num_levels, args.seed, scale_rewards=args.norm_reward)
+            envs.reset()
+            return envs, None
+        if self.envpool:
+            envs = self.module.make_envs(args, device, args.seed)
             envs.reset()
             return envs, None
         envs = self.module.make_envs(args, args.num_envs)
@@ -133,20 +160,51 @@ class Script:
     def agent(self, args, envs):
         if self.procgen:
             return self.module.Agent(envs.num_actions, args)
+        if self.envpool:
+            return self.module.Agent(envs.obs_dim, envs.act_dim, args)
         obs_dim = int(math.prod(envs.single_observation_space.shape))
-        return self.module.Agent(obs_dim, int(math.prod(envs.single_action_space.shape)), args)
+        space = envs.single_action_space
+        actions = int(space.n) if self.family == "discrete" else int(math.prod(space.shape))
+        return self.module.Agent(obs_dim, actions, args)
 
     def rollout(self, agent, envs, next_obs, args, device):
-        """A batch and the next observation (None for ProcGen, whose envs keep it)."""
+        """A batch and the next observation (None where the envs keep it)."""
+        module, ignored = self.module, lambda *episode: None
         if self.procgen:
-            return self.module.rollout_and_advantages(agent, envs, None, args, device, lambda *e: None), None
-        return self.module.rollout_and_advantages(agent, envs, next_obs, args, device, lambda *e: None)
+            return module.rollout_and_advantages(agent, envs, None, args, device, ignored), None
+        if self.envpool:
+            timings = dict.fromkeys(("env", "act", "values"), 0.0)
+            return module.rollout_and_advantages(agent, envs, args, device, ignored, timings), None
+        return module.rollout_and_advantages(agent, envs, next_obs, args, device, ignored)
 
+    def compare_sizes(self) -> dict:
+        """The sizes of the update, rollout and compile checks."""
+        if self.procgen or self.envpool:
+            return dict(num_envs=4, num_steps=16, num_minibatches=2, update_epochs=2)
+        return dict(num_envs=1, num_steps=64, num_minibatches=2, update_epochs=2)
 
-def compare_sizes(script: Script) -> dict:
-    if script.procgen:
-        return dict(num_envs=4, num_steps=16, num_minibatches=2, update_epochs=2)
-    return dict(num_envs=1, num_steps=64, num_minibatches=2, update_epochs=2)
+    def cli_sizes(self) -> dict:
+        """The flags of the CLI check's runs that size them, as {flag: value}; one iteration is
+        num_envs x num_steps steps and writes a checkpoint."""
+        a3c = self.name.startswith("a3c")
+        if self.procgen or self.envpool:
+            sizes = {"--num-envs": 4, "--num-steps": 16}
+        else:
+            sizes = {"--num-envs": 1, "--num-steps": 5 if a3c else 64}
+        sizes.update({"--num-minibatches": 1 if a3c else 2, "--update-epochs": 1})
+        sizes["--checkpoint-every"] = sizes["--num-envs"] * sizes["--num-steps"]
+        if self.envpool:
+            sizes.update({"--env-threads": 1, "--torch-threads": 1})
+        return sizes
+
+    def sps_sizes(self, quick: bool) -> dict:
+        """Tiny with quick; else the script's defaults (EnvPool's 2048 envs and a thread per core included), but
+        for ProcGen 16 envs x 64 steps."""
+        if self.procgen:
+            return dict(num_envs=2, num_steps=8, num_minibatches=2) if quick else dict(num_envs=16, num_steps=64)
+        if self.envpool:
+            return dict(num_envs=4, num_steps=8, num_minibatches=2) if quick else dict(torch_threads=0, env_threads=0)
+        return dict(num_steps=64, num_minibatches=2) if quick else {}
 
 
 # ---------------------------------------------------------------- helpers
@@ -228,6 +286,11 @@ def relative(a: torch.Tensor, b: torch.Tensor, scale: torch.Tensor | None = None
     return 0.0 if diff == 0 else float(diff / norm) if norm > 0 else math.inf
 
 
+def all_finite(x) -> bool:
+    """Whether every value of x, a tensor (on any device) or an array, is finite."""
+    return bool(torch.isfinite(torch.as_tensor(x)).all())
+
+
 def flat(tensors) -> torch.Tensor:
     return torch.cat([t.detach().reshape(-1).double().cpu() for t in tensors])
 
@@ -277,7 +340,7 @@ def within(measured: dict, tolerance: tuple[float, float, float]) -> list[str]:
 def reference_state(script: Script, args):
     """An agent, seeded, and a batch from its rollout on the CPU."""
     torch.manual_seed(args.seed)
-    envs, next_obs = script.envs(args)
+    envs, next_obs = script.envs(args, torch.device("cpu"))
     agent = script.agent(args, envs)
     batch, _ = script.rollout(agent, envs, next_obs, args, torch.device("cpu"))
     envs.close()
@@ -285,7 +348,7 @@ def reference_state(script: Script, args):
 
 
 def check_update(script: Script, device: torch.device) -> dict:
-    args = script.args(**compare_sizes(script))
+    args = script.args(**script.compare_sizes())
     agent, batch = reference_state(script, args)
     initial = {name: p.detach().clone() for name, p in agent.named_parameters()}
     reference = one_update(script, agent, batch, args, torch.device("cpu"), reference=True)
@@ -301,7 +364,7 @@ def check_update(script: Script, device: torch.device) -> dict:
 
 
 def check_rollout(script: Script, device: torch.device) -> dict:
-    args = script.args(**compare_sizes(script))
+    args = script.args(**script.compare_sizes())
     agent, cpu_batch = reference_state(script, args)
     device_agent = to_device(copy.deepcopy(agent), device)
     # the critic's values of the same observations, dropout off, before the rollout moves the normalised weights
@@ -313,11 +376,11 @@ def check_rollout(script: Script, device: torch.device) -> dict:
         torch.manual_seed(3)
         values = relative(on_device, agent.get_value(obs))
     torch.manual_seed(args.seed)
-    envs, next_obs = script.envs(args)
+    envs, next_obs = script.envs(args, device)
     batch, _ = script.rollout(device_agent, envs, next_obs, args, device)
     envs.close()
     problems = [f"Batch.{name} not on {device}" for name in off_device(vars(batch), device)]
-    if not (np.isfinite(batch.values).all() and np.isfinite(batch.advantages).all()):
+    if not (all_finite(batch.values) and all_finite(batch.advantages)):
         problems.append("non-finite values or advantages")
     if batch.obs.shape != cpu_batch.obs.shape:
         problems.append(f"obs of shape {tuple(batch.obs.shape)}, on the CPU {tuple(cpu_batch.obs.shape)}")
@@ -328,7 +391,7 @@ def check_rollout(script: Script, device: torch.device) -> dict:
 
 
 def check_compile(script: Script, device: torch.device) -> dict:
-    args = script.args(**compare_sizes(script))
+    args = script.args(**script.compare_sizes())
     agent, batch = reference_state(script, args)
     initial = {name: p.detach().clone() for name, p in agent.named_parameters()}
     compiled_args = dataclasses.replace(args, compile=True)
@@ -348,18 +411,15 @@ def check_compile(script: Script, device: torch.device) -> dict:
 
 
 def cli_flags(script: Script, device: torch.device) -> list[str]:
-    if script.procgen:
-        sizes = ["--env-id", "starpilot", "--num-envs", "4", "--num-steps", "16", "--checkpoint-every", "1"]
-    else:
-        steps = "5" if script.name.startswith("a3c") else "64"
-        sizes = ["--env-id", "Hopper-v4", "--num-steps", steps, "--checkpoint-every", steps]
-    sizes += ["--num-minibatches", "1" if script.name.startswith("a3c") else "2", "--update-epochs", "1"]
-    return [*sizes, "--no-compile", "--no-progress", "--cuda" if device.type == "cuda" else "--no-cuda"]
+    sizes = [str(x) for flag, value in script.cli_sizes().items() for x in (flag, value)]
+    device_flag = "--cuda" if device.type == "cuda" else "--no-cuda"
+    return ["--env-id", ENV_IDS[script.family], *sizes, "--no-compile", "--no-progress", device_flag]
 
 
 def check_cli(script: Script, device: torch.device) -> dict:
     """Train two iterations with the device, resume to three, evaluate the checkpoint on the CPU."""
-    per_iteration = 64 if script.procgen else 5 if script.name.startswith("a3c") else 64
+    sizes = script.cli_sizes()
+    per_iteration = sizes["--num-envs"] * sizes["--num-steps"]
     with tempfile.TemporaryDirectory() as cwd:
 
         def run(*argv: str) -> subprocess.CompletedProcess:
@@ -411,14 +471,19 @@ def sps(script: Script, device: torch.device, quick: bool, deterministic: bool =
 
 
 def steps_per_second(script: Script, device: torch.device, quick: bool) -> float:
-    if script.procgen:
-        sizes = dict(num_envs=2, num_steps=8, num_minibatches=2) if quick else dict(num_envs=16, num_steps=64)
-    else:
-        sizes = dict(num_steps=64, num_minibatches=2) if quick else {}
-    args = script.args(**sizes)
+    args = script.args(**script.sps_sizes(quick))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(script.torch_threads(args))
+    try:
+        return timed_iterations(script, args, device, quick)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def timed_iterations(script: Script, args, device: torch.device, quick: bool) -> float:
     target = args.num_envs * args.num_steps if quick else max(2 * args.num_envs * args.num_steps, 2048)
     torch.manual_seed(args.seed)
-    envs, next_obs = script.envs(args)
+    envs, next_obs = script.envs(args, device)
     agent = to_device(script.agent(args, envs), device)
     optimizer = script.module.make_optimizer(agent, args)
     steps, start = -1, None

@@ -7,7 +7,6 @@ that answer as such a machine would and record what is done to its generator, an
 recorded and fails.
 """
 
-import dataclasses
 import json
 import math
 import os
@@ -17,19 +16,16 @@ import pytest
 import torch
 
 from benchmark import gpu_check
+from tests.cuda_fakes import cuda_state, tiny_setup  # and its fixtures running_on_one_gpu, host_reads
 from tests.harness import ROOT, load_script, run_dirs, run_in_process
 
-SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
+# the EnvPool family's CUDA path is tested in tests/envpool_cases.py, in a process of its own
+SCRIPTS = sorted(p.stem for family in ("continuous", "discrete", "procgen") for p in ROOT.glob(f"*_{family}.py"))
 # imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
 MODULES = {name: load_script(name) for name in SCRIPTS}
 vsop = MODULES["vsop_continuous"]
-ONE_PER_FAMILY = [vsop, MODULES["vsop_procgen"]]
+ONE_PER_FAMILY = [vsop, MODULES["vsop_discrete"], MODULES["vsop_procgen"]]
 torch.set_num_threads(1)
-
-
-def cuda_state(fill: int) -> torch.Tensor:
-    """A stand-in for a CUDA generator's state (a ByteTensor of its seed and offset)."""
-    return torch.full((16,), fill, dtype=torch.uint8)
 
 
 @pytest.fixture
@@ -51,26 +47,6 @@ def two_visible_gpus(monkeypatch):
     for module in (torch.cuda, torch.cuda.random):
         monkeypatch.setattr(module, "device_count", device_count)
     return inits
-
-
-@pytest.fixture
-def running_on_one_gpu(monkeypatch):
-    """A process training on the only GPU of its machine; returns the calls made to that GPU's generator."""
-    calls = []
-
-    def set_rng_state(state, device="cuda"):
-        if torch.device(device).index not in (None, 0):
-            raise RuntimeError("CUDA error: invalid device ordinal")
-        calls.append(("set_rng_state", state))
-
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
-    for module in (torch.cuda, torch.cuda.random):
-        monkeypatch.setattr(module, "device_count", lambda: 1)
-        monkeypatch.setattr(module, "set_rng_state", set_rng_state)
-    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state(7))
-    monkeypatch.setattr(torch.cuda, "manual_seed", lambda seed: calls.append(("manual_seed", seed)))
-    return calls
 
 
 SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2", "--update-epochs", "1"]
@@ -214,44 +190,6 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
 # ---------------------------------------------------------------- the update's finiteness check
 
 
-def tiny_setup(module, num_minibatches: int):
-    """An agent, its optimiser, arguments of 2 epochs over num_minibatches, and a made-up batch of 16 steps."""
-    steps, procgen = 16, module.SCRIPT.endswith("_procgen")
-    args = module.Args(progress=False, cuda=False, num_steps=steps, num_envs=1, update_epochs=2, compile=False)
-    args = dataclasses.replace(args, num_minibatches=num_minibatches, **({} if procgen else {"env_id": "Pendulum-v1"}))
-    torch.manual_seed(0)
-    agent = module.Agent(15, args) if procgen else module.Agent(3, 1, args)
-    common = dict(logprobs=torch.full((steps, 1), -1.0), rewards=None, dones=None, next_obs=None)
-    common.update(values=np.zeros((steps, 1)), advantages=np.linspace(-1, 1, steps).reshape(steps, 1))
-    if procgen:
-        obs = torch.randint(0, 256, (steps, 1, 3, 64, 64), dtype=torch.uint8)
-        batch = module.Batch(obs=obs, actions=torch.randint(0, 15, (steps, 1)), **common)
-    else:
-        batch = module.Batch(
-            obs=torch.randn(steps, 1, 3), actions=torch.randn(steps, 1, 1), terminated=None, final_obs=[], **common
-        )
-    return agent, module.make_optimizer(agent, args), args, batch
-
-
-@pytest.fixture
-def host_reads(monkeypatch):
-    """The names of the calls that read a tensor's value on the host (each one a synchronisation on a GPU)."""
-    reads = []
-
-    def counting(name):
-        original = getattr(torch.Tensor, name)
-
-        def read(self, *a):
-            reads.append(name)
-            return original(self, *a)
-
-        return read
-
-    for name in ("__bool__", "item", "__int__", "__float__", "tolist"):
-        monkeypatch.setattr(torch.Tensor, name, counting(name))
-    return reads
-
-
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_an_update_reads_one_value_on_the_host_however_many_minibatches(name, host_reads):
     module = MODULES[name]
@@ -319,6 +257,21 @@ def test_gpu_check_passes_the_cpu_against_itself(tmp_path):
     assert results["cli"]["detail"].startswith("eval: mean episodic_return=")
     assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
     assert "| `vsop_continuous.py` | update | ok |" in table and "4 of 4 checks passed" in table
+
+
+def test_gpu_check_passes_the_cpu_against_itself_on_a_discrete_script(tmp_path):
+    """A categorical policy on CartPole-v1; its update draws only permutations and dropout masks, both routed
+    through the CPU generator, so the CPU against itself is one computation again."""
+    code, summary, table = run_gpu_check(tmp_path, "--scripts", "vsop_discrete.py", *FAST_CHECKS)
+    assert code == 0 and summary["passed"], summary
+    results = {r["check"]: r for r in summary["results"]}
+    assert set(results) == {"update", "rollout", "sps"}
+    assert results["update"]["measured"] == {
+        key: {"loss": 0.0, "gradients": 0.0, "parameters": 0.0} for key in ("tf32 off", "tf32 on")
+    }
+    assert results["rollout"]["measured"] == {"values": 0.0}
+    assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
+    assert "| `vsop_discrete.py` | update | ok |" in table and "3 of 3 checks passed" in table
 
 
 def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatch, capsys):

@@ -1,0 +1,83 @@
+"""A GPU simulated where the code asks about one, and a tiny update, for the CUDA-path tests of every family
+(tests/test_cuda_path.py; the EnvPool family's in tests/envpool_cases.py, a process of its own).
+
+torch's own functions are replaced by ones that answer as a machine with a GPU would and record what is done to
+its generator, or that count the reads of a tensor's value on the host.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+
+def cuda_state(fill: int) -> torch.Tensor:
+    """A stand-in for a CUDA generator's state (a ByteTensor of its seed and offset)."""
+    return torch.full((16,), fill, dtype=torch.uint8)
+
+
+@pytest.fixture
+def running_on_one_gpu(monkeypatch):
+    """A process training on the only GPU of its machine; returns the calls made to that GPU's generator."""
+    calls = []
+
+    def set_rng_state(state, device="cuda"):
+        if torch.device(device).index not in (None, 0):
+            raise RuntimeError("CUDA error: invalid device ordinal")
+        calls.append(("set_rng_state", state))
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "device_count", lambda: 1)
+        monkeypatch.setattr(module, "set_rng_state", set_rng_state)
+    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state(7))
+    monkeypatch.setattr(torch.cuda, "manual_seed", lambda seed: calls.append(("manual_seed", seed)))
+    return calls
+
+
+@pytest.fixture
+def host_reads(monkeypatch):
+    """The names of the calls that read a tensor's value on the host (each one a synchronisation on a GPU)."""
+    reads = []
+
+    def counting(name):
+        original = getattr(torch.Tensor, name)
+
+        def read(self, *a):
+            reads.append(name)
+            return original(self, *a)
+
+        return read
+
+    for name in ("__bool__", "item", "__int__", "__float__", "tolist"):
+        monkeypatch.setattr(torch.Tensor, name, counting(name))
+    return reads
+
+
+def tiny_setup(module, num_minibatches: int):
+    """An agent, its optimiser, arguments of 2 epochs over num_minibatches, and a made-up batch of 16 steps of
+    one env, shaped as the script's family makes them."""
+    steps, family = 16, module.SCRIPT.rsplit("_", 1)[1]
+    env_id = {"continuous": "Pendulum-v1", "discrete": "CartPole-v1", "envpool": "Hopper-v4"}.get(family)
+    args = module.Args(progress=False, cuda=False, num_steps=steps, num_envs=1, update_epochs=2, compile=False)
+    args = dataclasses.replace(args, num_minibatches=num_minibatches, **({"env_id": env_id} if env_id else {}))
+    torch.manual_seed(0)
+    logprobs, advantages = torch.full((steps, 1), -1.0), np.linspace(-1, 1, steps).reshape(steps, 1)
+    common = dict(logprobs=logprobs, rewards=None, dones=None, next_obs=None, values=np.zeros((steps, 1)))
+    if family == "procgen":
+        agent = module.Agent(15, args)
+        obs = torch.randint(0, 256, (steps, 1, 3, 64, 64), dtype=torch.uint8)
+        batch = module.Batch(obs=obs, actions=torch.randint(0, 15, (steps, 1)), advantages=advantages, **common)
+    elif family == "envpool":  # every field a tensor, as on the device
+        agent = module.Agent(3, 1, args)
+        common.update(values=torch.zeros(steps, 1), advantages=torch.as_tensor(advantages, dtype=torch.float32))
+        batch = module.Batch(obs=torch.randn(steps, 1, 3), actions=torch.randn(steps, 1, 1), **common)
+    else:
+        discrete = family == "discrete"
+        agent = module.Agent(4, 2, args) if discrete else module.Agent(3, 1, args)
+        obs = torch.randn(steps, 1, 4 if discrete else 3)
+        actions = torch.randint(0, 2, (steps, 1)) if discrete else torch.randn(steps, 1, 1)
+        batch = module.Batch(obs=obs, actions=actions, terminated=None, final_obs=[], advantages=advantages, **common)
+    return agent, module.make_optimizer(agent, args), args, batch
