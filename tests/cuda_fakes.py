@@ -6,6 +6,7 @@ its generator, or that count the reads of a tensor's value on the host.
 """
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -39,14 +40,15 @@ def running_on_one_gpu(monkeypatch):
 
 @pytest.fixture
 def host_reads(monkeypatch):
-    """The names of the calls that read a tensor's value on the host (each one a synchronisation on a GPU)."""
+    """The calls that read a tensor's value on the host (each one a synchronisation where the tensor is on a
+    GPU), as (name, tensor)."""
     reads = []
 
     def counting(name):
         original = getattr(torch.Tensor, name)
 
         def read(self, *a):
-            reads.append(name)
+            reads.append((name, self))
             return original(self, *a)
 
         return read
@@ -81,3 +83,64 @@ def tiny_setup(module, num_minibatches: int):
         actions = torch.randint(0, 2, (steps, 1)) if discrete else torch.randn(steps, 1, 1)
         batch = module.Batch(obs=obs, actions=actions, terminated=None, final_obs=[], advantages=advantages, **common)
     return agent, module.make_optimizer(agent, args), args, batch
+
+
+# ---------------------------------------------------------------- the checks of each family's CUDA path
+
+
+def check_restore_cuda_rng(module, calls: list) -> None:
+    """restore_cuda_rng, under running_on_one_gpu (whose calls are `calls`): a list of states (earlier versions')
+    restores its first, a state itself, and a CPU checkpoint's None seeds the GPU from the CPU state."""
+    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
+    module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
+    module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
+    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in calls] == [
+        ("set_rng_state", 3),
+        ("set_rng_state", 5),
+        ("manual_seed", module.seed_from_state(torch.get_rng_state())),
+    ]
+
+
+def check_one_host_read_per_update(module, reads: list) -> None:
+    """An update reads one value on the host (under host_reads, whose reads are `reads`), however many
+    minibatches. The step counts of an optimiser that is not fused (Adam with foreach) are read too, but torch
+    keeps them on the CPU on a GPU as well: no synchronisation, so they do not count."""
+    for num_minibatches in (2, 8):
+        agent, optimizer, args, batch = tiny_setup(module, num_minibatches)
+        reads.clear()
+        module.update(agent, optimizer, batch, args, 1)
+        steps = [s["step"] for s in optimizer.state.values() if "step" in s and not optimizer.defaults.get("fused")]
+        synchronising = [name for name, t in reads if not any(t is step for step in steps)]
+        assert synchronising == ["__bool__"], num_minibatches  # the one check of check_finite
+
+
+def check_a_non_finite_loss_raises_diverged(module) -> None:
+    """A NaN loss in the third of 8 minibatches raises Diverged, after every minibatch ran (one check, at the
+    end)."""
+    agent, optimizer, args, batch = tiny_setup(module, 4)
+    calls = []
+
+    def loss_nan_at_the_third_call(*inputs):
+        outputs = module.minibatch_loss(*inputs)
+        calls.append(True)
+        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
+
+    with pytest.raises(module.Diverged, match=r"^non-finite loss at iteration 7$"):
+        module.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
+    assert len(calls) == (16 if module.SCRIPT == "rmpg_continuous" else 8)
+
+
+def check_check_finite_names_the_first_non_finite(module) -> None:
+    """check_finite passes large finite values and names the first minibatch's non-finite loss or gradient norm."""
+
+    def check(losses, grad_norms):
+        module.check_finite([torch.tensor(x) for x in losses], [torch.tensor(x) for x in grad_norms], 4)
+
+    check([1.0, -2.0, 3e38], [0.5, 1e30, 0.0])  # large but finite
+    for losses, grad_norms, name in [
+        ([1.0, math.nan, math.nan], [1.0, 2.0, math.nan], "loss"),
+        ([1.0, 2.0, math.nan], [1.0, math.inf, math.nan], "gradient norm"),  # the loss of minibatch 2 came later
+        ([-math.inf], [math.nan], "loss"),
+    ]:
+        with pytest.raises(module.Diverged, match=rf"^non-finite {name} at iteration 4$"):
+            check(losses, grad_norms)

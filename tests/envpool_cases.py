@@ -1,8 +1,11 @@
 """The EnvPool family (vsop_envpool.py, ppo_envpool.py, a3c_envpool.py, dpo_envpool.py): Table 6's defaults, the
-VSOP loss, the rollout over EnvPool's reset steps, the normalisation over all envs, and real runs on Hopper-v4."""
+VSOP loss, the rollout over EnvPool's reset steps, the normalisation over all envs, real runs on Hopper-v4, and the
+CUDA path (as tests/test_cuda_path.py for the other families) with benchmark/gpu_check.py on the CPU."""
 
 import dataclasses
 import inspect
+import json
+import math
 import os
 from pathlib import Path
 
@@ -10,6 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from benchmark import gpu_check
+from tests import cuda_fakes
 from tests.envpool_fakes import FakeMujoco
 from tests.harness import ROOT, load_script, run_in_process, run_script, scalars
 
@@ -304,3 +309,66 @@ def test_another_script_s_run_is_refused_and_another_task_is_named(hopper_run):
     sizes = f"observations {obs_space.shape[0]}, actions {action_space.shape[0]}"
     with pytest.raises(ppo.UsageError, match=f"the run's Hopper-v4 has observations 11, actions 3; Ant-v4 has {sizes}"):
         run_in_process(ppo, ["--resume", str(run_dir), "--env-id", "Ant-v4", "--total-timesteps", "96"], folder)
+
+
+# ---------------------------------------------------------------- the CUDA path (fixtures: tests/cuda_fakes.py)
+
+
+def test_restore_cuda_rng(running_on_one_gpu):
+    cuda_fakes.check_restore_cuda_rng(vsop, running_on_one_gpu)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_an_update_reads_one_value_on_the_host_however_many_minibatches(algo, host_reads):
+    """Of a batch whose every field is a tensor, as EnvPool's rollout gives it."""
+    cuda_fakes.check_one_host_read_per_update(scripts[algo], host_reads)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_an_update_with_a_non_finite_loss_raises_diverged(algo):
+    cuda_fakes.check_a_non_finite_loss_raises_diverged(scripts[algo])
+
+
+def test_check_finite_names_the_first_non_finite_minibatch():
+    cuda_fakes.check_check_finite_names_the_first_non_finite(vsop)
+
+
+# ---------------------------------------------------------------- benchmark/gpu_check.py, the CPU as the device
+
+
+def run_gpu_check(folder, *flags: str) -> tuple[int, dict, str]:
+    code = gpu_check.main(["--device", "cpu", "--quick", "--out", str(folder), *flags])
+    return code, json.loads((folder / "gpu_check.json").read_text()), (folder / "gpu_check.md").read_text()
+
+
+def test_gpu_check_passes_the_cpu_against_itself(tmp_path):
+    """EnvPool's envs made for the CPU on both sides, the batch all tensors: one computation, no difference; the
+    CLI run trains, resumes and evaluates with --eval-only."""
+    flags = ["--scripts", "ppo_envpool.py", "--checks", "update", "rollout", "sps", "cli"]
+    code, summary, table = run_gpu_check(tmp_path, *flags)
+    assert code == 0 and summary["passed"], summary
+    results = {r["check"]: r for r in summary["results"]}
+    assert set(results) == {"update", "rollout", "sps", "cli"}
+    assert results["update"]["measured"] == {
+        key: {"loss": 0.0, "gradients": 0.0, "parameters": 0.0} for key in ("tf32 off", "tf32 on")
+    }
+    assert results["rollout"]["measured"] == {"values": 0.0}
+    assert results["cli"]["detail"].startswith("eval: mean episodic_return=")
+    assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
+    assert "| `ppo_envpool.py` | cli | ok (eval: mean episodic_return=" in table and "4 of 4 checks passed" in table
+
+
+def test_gpu_check_fails_on_a_tensor_left_on_another_device_and_on_non_finite_advantages(tmp_path, monkeypatch):
+    rollout = vsop.rollout_and_advantages
+
+    def faulty(*args):
+        batch = rollout(*args)
+        batch.dones = batch.dones.to("meta")
+        batch.advantages[0, 0] = math.nan  # a tensor, as every field of the batch
+        return batch
+
+    monkeypatch.setattr(vsop, "rollout_and_advantages", faulty)
+    code, summary, table = run_gpu_check(tmp_path, "--scripts", "vsop_envpool.py", "--checks", "rollout")
+    assert code == 1 and not summary["passed"]
+    assert summary["results"][0]["detail"] == "Batch.dones not on cpu; non-finite values or advantages"
+    assert "FAILED: Batch.dones not on cpu; non-finite values or advantages" in table

@@ -8,7 +8,6 @@ recorded and fails.
 """
 
 import json
-import math
 import os
 
 import numpy as np
@@ -16,7 +15,8 @@ import pytest
 import torch
 
 from benchmark import gpu_check
-from tests.cuda_fakes import cuda_state, tiny_setup  # and its fixtures running_on_one_gpu, host_reads
+from tests import cuda_fakes
+from tests.cuda_fakes import cuda_state  # and the fixtures running_on_one_gpu and host_reads, by conftest.py
 from tests.harness import ROOT, load_script, run_dirs, run_in_process
 
 # the EnvPool family's CUDA path is tested in tests/envpool_cases.py, in a process of its own
@@ -138,14 +138,7 @@ def test_the_seed_comes_from_the_cpu_state_and_leaves_the_cpu_stream_alone(modul
 
 @pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
 def test_restore_cuda_rng_of_each_family(module, running_on_one_gpu):
-    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
-    module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
-    module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
-    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
-        ("set_rng_state", 3),
-        ("set_rng_state", 5),
-        ("manual_seed", module.seed_from_state(torch.get_rng_state())),
-    ]
+    cuda_fakes.check_restore_cuda_rng(module, running_on_one_gpu)
 
 
 # ---------------------------------------------------------------- torch.compile without its toolchain
@@ -192,43 +185,17 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_an_update_reads_one_value_on_the_host_however_many_minibatches(name, host_reads):
-    module = MODULES[name]
-    for num_minibatches in (2, 8):
-        agent, optimizer, args, batch = tiny_setup(module, num_minibatches)
-        host_reads.clear()
-        module.update(agent, optimizer, batch, args, 1)
-        assert host_reads == ["__bool__"], num_minibatches  # the one check of check_finite
+    cuda_fakes.check_one_host_read_per_update(MODULES[name], host_reads)
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_an_update_with_a_non_finite_loss_raises_diverged(name):
-    module = MODULES[name]
-    agent, optimizer, args, batch = tiny_setup(module, 4)
-    calls = []
-
-    def loss_nan_at_the_third_call(*inputs):
-        outputs = module.minibatch_loss(*inputs)
-        calls.append(True)
-        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
-
-    with pytest.raises(module.Diverged, match=r"^non-finite loss at iteration 7$"):
-        module.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
-    assert len(calls) == (16 if name == "rmpg_continuous" else 8)  # every minibatch ran: one check, at the end
+    cuda_fakes.check_a_non_finite_loss_raises_diverged(MODULES[name])
 
 
 @pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
 def test_check_finite_names_the_first_non_finite_minibatch(module):
-    def check(losses, grad_norms):
-        module.check_finite([torch.tensor(x) for x in losses], [torch.tensor(x) for x in grad_norms], 4)
-
-    check([1.0, -2.0, 3e38], [0.5, 1e30, 0.0])  # large but finite
-    for losses, grad_norms, name in [
-        ([1.0, math.nan, math.nan], [1.0, 2.0, math.nan], "loss"),
-        ([1.0, 2.0, math.nan], [1.0, math.inf, math.nan], "gradient norm"),  # the loss of minibatch 2 came later
-        ([-math.inf], [math.nan], "loss"),
-    ]:
-        with pytest.raises(module.Diverged, match=rf"^non-finite {name} at iteration 4$"):
-            check(losses, grad_norms)
+    cuda_fakes.check_check_finite_names_the_first_non_finite(module)
 
 
 # ---------------------------------------------------------------- benchmark/gpu_check.py, the CPU as the device
