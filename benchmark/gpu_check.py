@@ -105,6 +105,7 @@ def import_script(name: str):
 
 # ---------------------------------------------------------------- the four families, behind one interface
 
+# the task of each family's checks
 ENV_IDS = {"continuous": "Hopper-v4", "discrete": "CartPole-v1", "procgen": "starpilot", "envpool": "Hopper-v4"}
 
 
@@ -213,7 +214,10 @@ class Script:
 @contextlib.contextmanager
 def draws_on_the_cpu(module):
     """Within, the random draws of an update come from the CPU generator, moved to where they are used, so
-    that an update on another device draws the same numbers as one on the CPU."""
+    that an update on another device draws the same numbers as one on the CPU. Every family's update draws
+    a permutation per epoch and, with dropout, ConsistentDropout's masks; RMPG's also draws actions (rand,
+    randn_like). The rollouts' action samples (randn_like; the discrete scripts' multinomial) need no
+    routing: no check compares two rollouts draw by draw."""
     saved = [(torch, "randperm", torch.randperm), (torch, "rand", torch.rand), (torch, "randn_like", torch.randn_like)]
 
     def randperm(n, *, device=None, **kwargs):
