@@ -7,9 +7,7 @@ that answer as such a machine would and record what is done to its generator, an
 recorded and fails.
 """
 
-import dataclasses
 import json
-import math
 import os
 
 import numpy as np
@@ -17,19 +15,17 @@ import pytest
 import torch
 
 from benchmark import gpu_check
+from tests import cuda_fakes
+from tests.cuda_fakes import cuda_state  # and the fixtures running_on_one_gpu and host_reads, by conftest.py
 from tests.harness import ROOT, load_script, run_dirs, run_in_process
 
-SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
+# the EnvPool family's CUDA path is tested in tests/envpool_cases.py, in a process of its own
+SCRIPTS = sorted(p.stem for family in ("continuous", "discrete", "procgen") for p in ROOT.glob(f"*_{family}.py"))
 # imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
 MODULES = {name: load_script(name) for name in SCRIPTS}
 vsop = MODULES["vsop_continuous"]
-ONE_PER_FAMILY = [vsop, MODULES["vsop_procgen"]]
+ONE_PER_FAMILY = [vsop, MODULES["vsop_discrete"], MODULES["vsop_procgen"]]
 torch.set_num_threads(1)
-
-
-def cuda_state(fill: int) -> torch.Tensor:
-    """A stand-in for a CUDA generator's state (a ByteTensor of its seed and offset)."""
-    return torch.full((16,), fill, dtype=torch.uint8)
 
 
 @pytest.fixture
@@ -51,26 +47,6 @@ def two_visible_gpus(monkeypatch):
     for module in (torch.cuda, torch.cuda.random):
         monkeypatch.setattr(module, "device_count", device_count)
     return inits
-
-
-@pytest.fixture
-def running_on_one_gpu(monkeypatch):
-    """A process training on the only GPU of its machine; returns the calls made to that GPU's generator."""
-    calls = []
-
-    def set_rng_state(state, device="cuda"):
-        if torch.device(device).index not in (None, 0):
-            raise RuntimeError("CUDA error: invalid device ordinal")
-        calls.append(("set_rng_state", state))
-
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: True)
-    for module in (torch.cuda, torch.cuda.random):
-        monkeypatch.setattr(module, "device_count", lambda: 1)
-        monkeypatch.setattr(module, "set_rng_state", set_rng_state)
-    monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state(7))
-    monkeypatch.setattr(torch.cuda, "manual_seed", lambda seed: calls.append(("manual_seed", seed)))
-    return calls
 
 
 SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2", "--update-epochs", "1"]
@@ -162,14 +138,7 @@ def test_the_seed_comes_from_the_cpu_state_and_leaves_the_cpu_stream_alone(modul
 
 @pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
 def test_restore_cuda_rng_of_each_family(module, running_on_one_gpu):
-    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
-    module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
-    module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
-    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
-        ("set_rng_state", 3),
-        ("set_rng_state", 5),
-        ("manual_seed", module.seed_from_state(torch.get_rng_state())),
-    ]
+    cuda_fakes.check_restore_cuda_rng(module, running_on_one_gpu)
 
 
 # ---------------------------------------------------------------- torch.compile without its toolchain
@@ -214,83 +183,19 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
 # ---------------------------------------------------------------- the update's finiteness check
 
 
-def tiny_setup(module, num_minibatches: int):
-    """An agent, its optimiser, arguments of 2 epochs over num_minibatches, and a made-up batch of 16 steps."""
-    steps, procgen = 16, module.SCRIPT.endswith("_procgen")
-    args = module.Args(progress=False, cuda=False, num_steps=steps, num_envs=1, update_epochs=2, compile=False)
-    args = dataclasses.replace(args, num_minibatches=num_minibatches, **({} if procgen else {"env_id": "Pendulum-v1"}))
-    torch.manual_seed(0)
-    agent = module.Agent(15, args) if procgen else module.Agent(3, 1, args)
-    common = dict(logprobs=torch.full((steps, 1), -1.0), rewards=None, dones=None, next_obs=None)
-    common.update(values=np.zeros((steps, 1)), advantages=np.linspace(-1, 1, steps).reshape(steps, 1))
-    if procgen:
-        obs = torch.randint(0, 256, (steps, 1, 3, 64, 64), dtype=torch.uint8)
-        batch = module.Batch(obs=obs, actions=torch.randint(0, 15, (steps, 1)), **common)
-    else:
-        batch = module.Batch(
-            obs=torch.randn(steps, 1, 3), actions=torch.randn(steps, 1, 1), terminated=None, final_obs=[], **common
-        )
-    return agent, module.make_optimizer(agent, args), args, batch
-
-
-@pytest.fixture
-def host_reads(monkeypatch):
-    """The names of the calls that read a tensor's value on the host (each one a synchronisation on a GPU)."""
-    reads = []
-
-    def counting(name):
-        original = getattr(torch.Tensor, name)
-
-        def read(self, *a):
-            reads.append(name)
-            return original(self, *a)
-
-        return read
-
-    for name in ("__bool__", "item", "__int__", "__float__", "tolist"):
-        monkeypatch.setattr(torch.Tensor, name, counting(name))
-    return reads
-
-
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_an_update_reads_one_value_on_the_host_however_many_minibatches(name, host_reads):
-    module = MODULES[name]
-    for num_minibatches in (2, 8):
-        agent, optimizer, args, batch = tiny_setup(module, num_minibatches)
-        host_reads.clear()
-        module.update(agent, optimizer, batch, args, 1)
-        assert host_reads == ["__bool__"], num_minibatches  # the one check of check_finite
+    cuda_fakes.check_one_host_read_per_update(MODULES[name], host_reads)
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_an_update_with_a_non_finite_loss_raises_diverged(name):
-    module = MODULES[name]
-    agent, optimizer, args, batch = tiny_setup(module, 4)
-    calls = []
-
-    def loss_nan_at_the_third_call(*inputs):
-        outputs = module.minibatch_loss(*inputs)
-        calls.append(True)
-        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
-
-    with pytest.raises(module.Diverged, match=r"^non-finite loss at iteration 7$"):
-        module.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
-    assert len(calls) == (16 if name == "rmpg_continuous" else 8)  # every minibatch ran: one check, at the end
+    cuda_fakes.check_a_non_finite_loss_raises_diverged(MODULES[name])
 
 
 @pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
 def test_check_finite_names_the_first_non_finite_minibatch(module):
-    def check(losses, grad_norms):
-        module.check_finite([torch.tensor(x) for x in losses], [torch.tensor(x) for x in grad_norms], 4)
-
-    check([1.0, -2.0, 3e38], [0.5, 1e30, 0.0])  # large but finite
-    for losses, grad_norms, name in [
-        ([1.0, math.nan, math.nan], [1.0, 2.0, math.nan], "loss"),
-        ([1.0, 2.0, math.nan], [1.0, math.inf, math.nan], "gradient norm"),  # the loss of minibatch 2 came later
-        ([-math.inf], [math.nan], "loss"),
-    ]:
-        with pytest.raises(module.Diverged, match=rf"^non-finite {name} at iteration 4$"):
-            check(losses, grad_norms)
+    cuda_fakes.check_check_finite_names_the_first_non_finite(module)
 
 
 # ---------------------------------------------------------------- benchmark/gpu_check.py, the CPU as the device
@@ -319,6 +224,21 @@ def test_gpu_check_passes_the_cpu_against_itself(tmp_path):
     assert results["cli"]["detail"].startswith("eval: mean episodic_return=")
     assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
     assert "| `vsop_continuous.py` | update | ok |" in table and "4 of 4 checks passed" in table
+
+
+def test_gpu_check_passes_the_cpu_against_itself_on_a_discrete_script(tmp_path):
+    """A categorical policy on CartPole-v1; its update draws only permutations and dropout masks, both routed
+    through the CPU generator, so the CPU against itself is one computation again."""
+    code, summary, table = run_gpu_check(tmp_path, "--scripts", "vsop_discrete.py", *FAST_CHECKS)
+    assert code == 0 and summary["passed"], summary
+    results = {r["check"]: r for r in summary["results"]}
+    assert set(results) == {"update", "rollout", "sps"}
+    assert results["update"]["measured"] == {
+        key: {"loss": 0.0, "gradients": 0.0, "parameters": 0.0} for key in ("tf32 off", "tf32 on")
+    }
+    assert results["rollout"]["measured"] == {"values": 0.0}
+    assert results["sps"]["measured"]["device"] > 0 and results["sps"]["measured"]["cpu"] > 0
+    assert "| `vsop_discrete.py` | update | ok |" in table and "3 of 3 checks passed" in table
 
 
 def test_gpu_check_fails_on_a_tensor_left_on_another_device(tmp_path, monkeypatch, capsys):
