@@ -2,7 +2,7 @@ import sys
 
 import pytest
 
-from tests.cuda_fakes import host_reads, running_on_one_gpu  # noqa: F401 (fixtures of every test module)
+from tests.cuda_fakes import host_reads, running_on_one_gpu, two_visible_gpus  # noqa: F401 (fixtures of every test module)
 from tests.harness import ROOT
 
 sys.path.insert(0, str(ROOT))

@@ -1,5 +1,6 @@
-"""A GPU simulated where the code asks about one, and a tiny update, for the CUDA-path tests of every family
-(tests/test_cuda_path.py; the EnvPool family's in tests/envpool_cases.py, a process of its own).
+"""A GPU (or two) simulated where the code asks about one, and a tiny update, for the CUDA-path tests of every
+family (tests/test_cuda_path.py, the discrete runs of tests/test_discrete.py; the EnvPool family's in
+tests/envpool_cases.py, a process of its own).
 
 torch's own functions are replaced by ones that answer as a machine with a GPU would and record what is done to
 its generator, or that count the reads of a tensor's value on the host.
@@ -7,6 +8,7 @@ its generator, or that count the reads of a tensor's value on the host.
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -36,6 +38,31 @@ def running_on_one_gpu(monkeypatch):
     monkeypatch.setattr(torch.cuda, "get_rng_state", lambda device="cuda": cuda_state(7))
     monkeypatch.setattr(torch.cuda, "manual_seed", lambda seed: calls.append(("manual_seed", seed)))
     return calls
+
+
+def simulate_two_visible_gpus(monkeypatch) -> list:
+    """A machine with two GPUs, visible unless CUDA_VISIBLE_DEVICES is empty; returns the list of CUDA
+    initialisations, each of which fails."""
+    inits = []
+
+    def cuda_init():
+        inits.append(True)
+        raise RuntimeError("CUDA was initialised")
+
+    def device_count() -> int:
+        return 0 if os.environ.get("CUDA_VISIBLE_DEVICES") == "" else 2
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
+    monkeypatch.setattr(torch._C, "_cuda_init", cuda_init)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: device_count() > 0)
+    for module in (torch.cuda, torch.cuda.random):
+        monkeypatch.setattr(module, "device_count", device_count)
+    return inits
+
+
+@pytest.fixture
+def two_visible_gpus(monkeypatch):
+    return simulate_two_visible_gpus(monkeypatch)
 
 
 @pytest.fixture

@@ -261,17 +261,20 @@ RUN = [
 @pytest.fixture(scope="module", params=ALGORITHMS)
 def hopper_run(request, tmp_path_factory):
     """One short run of each script on Hopper-v4 (4 envs x 8 steps x 2 iterations), in this process (which runs
-    only this module: tests/test_envpool.py)."""
+    only this module: tests/test_envpool.py), with --no-cuda on a machine with two GPUs."""
     folder = tmp_path_factory.mktemp(request.param)
     script = scripts[request.param]
-    code = run_in_process(script, RUN, folder)
+    with pytest.MonkeyPatch.context() as monkeypatch:
+        cuda_inits = cuda_fakes.simulate_two_visible_gpus(monkeypatch)
+        code = run_in_process(script, RUN, folder)
     (run_dir,) = (folder / "runs").iterdir()
-    return request.param, script, code, run_dir, folder
+    return request.param, script, code, run_dir, folder, cuda_inits
 
 
 def test_a_run_finishes_writes_its_files_and_logs_its_phases(hopper_run):
-    _, _, code, run_dir, _ = hopper_run
+    _, _, code, run_dir, _, cuda_inits = hopper_run
     assert code == 0
+    assert cuda_inits == []  # --no-cuda: CUDA was never initialised
     assert (run_dir / "checkpoint.pt").is_file() and (run_dir / "model.pt").is_file()
     logged = scalars(run_dir)
     assert [step for step, _ in logged["losses/value_loss"]] == [32, 64]
@@ -280,7 +283,7 @@ def test_a_run_finishes_writes_its_files_and_logs_its_phases(hopper_run):
 
 
 def test_load_policy_acts_in_the_action_box(hopper_run):
-    _, script, _, run_dir, _ = hopper_run
+    _, script, _, run_dir, _, _ = hopper_run
     policy = script.load_policy(str(run_dir))
     obs = np.random.default_rng(0).normal(size=(5, 11))
     assert policy(obs[0]).shape == (3,) and policy(obs).shape == (5, 3)
@@ -289,7 +292,7 @@ def test_load_policy_acts_in_the_action_box(hopper_run):
 
 @pytest.mark.parametrize("hopper_run", ["vsop"], indirect=True)  # the same plumbing in every script
 def test_a_run_extended_by_resume_continues_its_steps(hopper_run):
-    _, script, _, run_dir, folder = hopper_run
+    _, script, _, run_dir, folder, _ = hopper_run
     resumed = run_script(
         Path(script.__file__).stem, "--resume", str(run_dir), "--total-timesteps", "96", "--no-progress", cwd=folder
     )
@@ -301,7 +304,7 @@ def test_a_run_extended_by_resume_continues_its_steps(hopper_run):
 
 @pytest.mark.parametrize("hopper_run", ["ppo"], indirect=True)
 def test_another_script_s_run_is_refused_and_another_task_is_named(hopper_run):
-    _, _, _, run_dir, folder = hopper_run
+    _, _, _, run_dir, folder, _ = hopper_run
     with pytest.raises(vsop.UsageError, match="a checkpoint of ppo_envpool, not of vsop_envpool"):
         vsop.load_policy(str(run_dir))
     ppo = scripts["ppo"]

@@ -16,7 +16,7 @@ import torch
 
 from benchmark import gpu_check
 from tests import cuda_fakes
-from tests.cuda_fakes import cuda_state  # and the fixtures running_on_one_gpu and host_reads, by conftest.py
+from tests.cuda_fakes import cuda_state  # and fixtures running_on_one_gpu, host_reads, two_visible_gpus: conftest
 from tests.harness import ROOT, load_script, run_dirs, run_in_process
 
 # the EnvPool family's CUDA path is tested in tests/envpool_cases.py, in a process of its own
@@ -26,27 +26,6 @@ MODULES = {name: load_script(name) for name in SCRIPTS}
 vsop = MODULES["vsop_continuous"]
 ONE_PER_FAMILY = [vsop, MODULES["vsop_discrete"], MODULES["vsop_procgen"]]
 torch.set_num_threads(1)
-
-
-@pytest.fixture
-def two_visible_gpus(monkeypatch):
-    """A machine with two GPUs, visible unless CUDA_VISIBLE_DEVICES is empty; returns the list of CUDA
-    initialisations, each of which fails."""
-    inits = []
-
-    def cuda_init():
-        inits.append(True)
-        raise RuntimeError("CUDA was initialised")
-
-    def device_count() -> int:
-        return 0 if os.environ.get("CUDA_VISIBLE_DEVICES") == "" else 2
-
-    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,1")
-    monkeypatch.setattr(torch._C, "_cuda_init", cuda_init)
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: device_count() > 0)
-    for module in (torch.cuda, torch.cuda.random):
-        monkeypatch.setattr(module, "device_count", device_count)
-    return inits
 
 
 SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2", "--update-epochs", "1"]

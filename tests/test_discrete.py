@@ -134,9 +134,10 @@ def test_a_box_action_env_is_a_one_line_error_naming_the_continuous_script(tmp_p
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_classic_preset_on_cartpole_logs_resumes_and_loads(tmp_path, capsys, script):
+def test_classic_preset_on_cartpole_logs_resumes_and_loads(tmp_path, capsys, script, two_visible_gpus):
     """configs/classic/ on CartPole-v1: two batches' worth of steps, the usual tags, then a resume to twice as many
-    steps, an evaluation, and the saved policy loaded back."""
+    steps, an evaluation, and the saved policy loaded back; --no-cuda on a machine with two GPUs never initialises
+    CUDA."""
     module = MODULES[script]
     config = ROOT / "configs" / "classic" / f"{script.removesuffix('_discrete')}.toml"
     values = module.load_config(str(config))
@@ -168,3 +169,4 @@ def test_classic_preset_on_cartpole_logs_resumes_and_loads(tmp_path, capsys, scr
         expected = policy.agent.actor(torch.from_numpy(obs)).argmax(-1).numpy()  # norm_obs is off in the preset
     assert policy(obs).tolist() == expected.tolist() and policy(obs[0]).shape == ()
     assert int(policy(obs[0])) == expected[0] and set(policy(obs).tolist()) <= {0, 1}
+    assert two_visible_gpus == []
