@@ -552,10 +552,12 @@ def parse_args(argv: list[str]):
 def select(data: dict[str, dict[str, list[RunData]]], args) -> tuple[dict[str, dict[str, list[RunData]]], list[str]]:
     """Apply --env-ids and --exp-names; returns the data and the exp names in table order."""
     if args.env_ids:
-        for e in args.env_ids:
-            if e not in data:
+        # a run's folder writes the "/" of an env id as "_" (MinAtar/Breakout-v1: MinAtar_Breakout-v1)
+        wanted = [e.replace("/", "_") for e in args.env_ids]
+        for e, folder_form in zip(args.env_ids, wanted):
+            if folder_form not in data:
                 warn(f"--env-ids: no runs of {e}")
-        data = {e: data[e] for e in args.env_ids if e in data}
+        data = {e: data[e] for e in wanted if e in data}
     exps = sorted({exp for by_exp in data.values() for exp in by_exp})
     if args.exp_names:
         for x in args.exp_names:

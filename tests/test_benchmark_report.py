@@ -571,3 +571,18 @@ def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
     # the flag's bad value is one line
     rc, _, err = run_report(argv + ["--overwrite", "--rank-p", "1.5"])
     assert rc == 2 and err.strip().count("\n") == 0 and "--rank-p must be between 0 and 1" in err
+
+
+def test_env_ids_take_a_namespaced_id_as_typed(tmp_path):
+    """The scripts write MinAtar/Breakout-v1's run folder as MinAtar_Breakout-v1__...: --env-ids takes either."""
+    runs = tmp_path / "runs"
+    for env in ("MinAtar_Breakout-v1", "Hopper-v4"):
+        write_run(runs, env, "alpha", 1, returns_of("Hopper-v4", "alpha", 1))
+    common = ["--reps", str(REPS), "--poi-reps", str(POI_REPS)]
+    for typed in ("MinAtar/Breakout-v1", "MinAtar_Breakout-v1"):
+        out = tmp_path / typed.replace("/", "-")
+        rc, _, err = run_report([str(runs), "--out", str(out), "--env-ids", typed, *common])
+        assert rc == 0, err
+        assert [r["env_id"] for r in read_csv(out / "final_scores_per_seed.csv")] == ["MinAtar_Breakout-v1"]
+    rc, _, err = run_report([str(runs), "--out", str(tmp_path / "x"), "--env-ids", "MinAtar/Pong-v1", "Hopper-v4"])
+    assert rc == 0 and "--env-ids: no runs of MinAtar/Pong-v1" in err
