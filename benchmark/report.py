@@ -842,7 +842,10 @@ def write_rank_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: lis
         for x, seeds in per_exp.items():
             if len(per_exp) > 1 and set(seeds) != every:
                 missing = " ".join(str(s) for s in sorted(every - set(seeds)))
-                warn(f"{env} {x}: no seed {missing} of the other exp names; its t-tests use the seeds each pair shares")
+                warn(
+                    f"{env} {x}: lacks seed {missing}, which other exp names have;"
+                    " its t-tests use the seeds each pair shares"
+                )
         ranks[env], untested = rank_env(per_exp, args.rank_p)
         for pair in sorted(sorted(p) for p in untested):
             notes.append(

@@ -556,7 +556,7 @@ def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
     argv = [str(runs), "--out", str(out), "--last-n", "3", "--reps", "20", "--poi-reps", "20", "--rank-scores"]
     rc, stdout, err = run_report(argv + ["--exp-names", "high", "mid", "low"])
     assert rc == 0
-    assert "CartPole-v1 mid: no seed 2 3 of the other exp names;" in err
+    assert "CartPole-v1 mid: lacks seed 2 3, which other exp names have;" in err
     rows = {(r["env_id"], r["exp_name"]): r for r in read_csv(out / "rank_scores.csv")}
     # CartPole: high beats low by 88, 88 and 90 (p = 6e-5); mid is tested against neither
     assert [rows[("CartPole-v1", x)]["rank"] for x in ("high", "mid", "low")] == ["1", "1", "2"]
