@@ -1,6 +1,6 @@
 """A GPU (or two) simulated where the code asks about one, and a tiny update, for the CUDA-path tests of every
-family (tests/test_cuda_path.py, the discrete runs of tests/test_discrete.py; the EnvPool family's in
-tests/envpool_cases.py, a process of its own).
+family (tests/test_cuda_path.py, the discrete runs of tests/test_discrete.py, the ProcGen runs on fake envs of
+tests/test_procgen.py; the EnvPool family's in tests/envpool_cases.py, a process of its own).
 
 torch's own functions are replaced by ones that answer as a machine with a GPU would and record what is done to
 its generator, or that count the reads of a tensor's value on the host.
