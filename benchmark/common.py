@@ -20,6 +20,7 @@ from pathlib import Path
 EVENT_FILE_PREFIX = "events.out.tfevents."
 RETURN_TAG = "charts/episodic_return"
 SPS_TAG = "charts/SPS"
+HYPERPARAMETERS_TAG = "hyperparameters/text_summary"  # the table of args each script logs at its start
 # run.py's bookkeeping inside a runs/ folder.
 LEDGER_NAME = "benchmark_ledger.jsonl"
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -435,6 +436,22 @@ def read_scalars(run_dir: Path, tags: tuple[str, ...]) -> tuple[dict[str, list[t
             out[tag] = sorted(((e.step, e.wall_time, float(e.value)) for e in acc.Scalars(tag)), key=lambda p: p[:2])
     last = max((e.step for tag in available if not tag.startswith("eval/") for e in acc.Scalars(tag)), default=0)
     return out, int(last)
+
+
+def read_env_id(run_dir: Path) -> str | None:
+    """The env id as the run typed it, from the `hyperparameters` text the scripts log (the last one, should
+    the run have been resumed); None where the folder has no such text.  A folder's name writes an id's "/" as
+    "_", so only this tells `MinAtar/Breakout-v1` from an env named `MinAtar_Breakout-v1`."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"tensors": 0, "scalars": 1})
+    acc.Reload()
+    if HYPERPARAMETERS_TAG not in acc.Tags().get("tensors", []):
+        return None
+    texts = acc.Tensors(HYPERPARAMETERS_TAG)
+    values = texts[-1].tensor_proto.string_val if texts else []
+    m = re.search(r"^\|env_id\|(.+)\|$", values[0].decode("utf-8", "replace"), re.M) if values else None
+    return m[1] if m else None
 
 
 def load_scalars(run_dir: Path, tags: tuple[str, ...]) -> dict[str, list[tuple[int, float, float]]]:

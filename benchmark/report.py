@@ -15,6 +15,9 @@ point per finished episode, at its global step; `--return-tag` picks another,
 e.g. `test/episodic_return`, the test levels of the ProcGen scripts, so that
 train and test returns are two reports) are what this tool reads, and
 the last step it logged any scalar at (evaluations aside) is how long it ran.
+The tables name an env as the run typed it (`MinAtar/Breakout-v1`, from the
+hyperparameters text the scripts log; the folder's name writes it
+`MinAtar_Breakout-v1`).
 Runs exported by export.py (`{run folder}.csv.gz`: its episodes and metadata)
 are read wherever they are found among the paths, or given as files, and give
 the same tables and figures as their run folders; committed results are such a
@@ -99,6 +102,7 @@ from benchmark.common import (
     has_event_files,
     ledger_records,
     parse_run_name,
+    read_env_id,
     read_export,
     read_scalars,
     record_run_dir,
@@ -118,6 +122,7 @@ class RunData:
     steps: np.ndarray  # global step of each finished episode, ascending
     returns: np.ndarray  # its episodic return
     last_step: int = 0  # the last global step the run logged a scalar at: how long it ran
+    env_id: str = ""  # as the run typed it (MinAtar/Breakout-v1); its folder's name has "_" for "/"
 
 
 # ----------------------------------------------------------------------------- loading
@@ -160,7 +165,9 @@ def load_run(path: Path, name: RunName, tag: str) -> RunData | None:
         return None
     steps = np.array([p[0] for p in points], dtype=np.float64)
     values = np.array([p[2] for p in points], dtype=np.float64)
-    return _finite(RunData(name, path, steps, values, last_step))
+    # an "_" in the folder's env id may stand for a "/"; the run's own record of it says
+    env_id = (read_env_id(path) if "_" in name.env_id else None) or name.env_id
+    return _finite(RunData(name, path, steps, values, last_step, env_id))
 
 
 def load_export(path: Path, tag: str) -> RunData | None:
@@ -190,7 +197,8 @@ def load_export(path: Path, tag: str) -> RunData | None:
     if len(values) == 0:
         warn(f"skipping {path}: no {tag} points in it")
         return None
-    return _finite(RunData(name, path, steps, values, last_step))
+    env_id = meta.get("env_id") if isinstance(meta.get("env_id"), str) else name.env_id
+    return _finite(RunData(name, path, steps, values, last_step, env_id))
 
 
 def _finite(run: RunData) -> RunData | None:
@@ -248,7 +256,7 @@ def discover(paths: list[Path], tag: str = RETURN_TAG) -> list[RunData]:
 def deduplicate(runs: list[RunData]) -> list[RunData]:
     newest: dict[tuple[str, str, int], RunData] = {}
     for run in sorted(runs, key=lambda r: r.name.time):
-        key = (run.name.env_id, run.name.exp_name, run.name.seed)
+        key = (run.env_id, run.name.exp_name, run.name.seed)
         if key in newest:
             warn(f"{key[0]} {key[1]} seed {key[2]}: using {run.name.folder}, ignoring older {newest[key].name.folder}")
         newest[key] = run
@@ -259,7 +267,7 @@ def group(runs: list[RunData]) -> dict[str, dict[str, list[RunData]]]:
     """{env_id: {exp_name: [runs sorted by seed]}}."""
     out: dict[str, dict[str, list[RunData]]] = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        out[run.name.env_id][run.name.exp_name].append(run)
+        out[run.env_id][run.name.exp_name].append(run)
     for by_exp in out.values():
         for lst in by_exp.values():
             lst.sort(key=lambda r: r.name.seed)
@@ -552,12 +560,14 @@ def parse_args(argv: list[str]):
 def select(data: dict[str, dict[str, list[RunData]]], args) -> tuple[dict[str, dict[str, list[RunData]]], list[str]]:
     """Apply --env-ids and --exp-names; returns the data and the exp names in table order."""
     if args.env_ids:
-        # a run's folder writes the "/" of an env id as "_" (MinAtar/Breakout-v1: MinAtar_Breakout-v1)
-        wanted = [e.replace("/", "_") for e in args.env_ids]
-        for e, folder_form in zip(args.env_ids, wanted):
-            if folder_form not in data:
+        # an id as typed, or as a run's folder writes it ("_" for "/": MinAtar_Breakout-v1)
+        chosen = {}
+        for e in args.env_ids:
+            found = [env for env in data if env.replace("/", "_") == e.replace("/", "_")]
+            if not found:
                 warn(f"--env-ids: no runs of {e}")
-        data = {e: data[e] for e in wanted if e in data}
+            chosen.update((env, data[env]) for env in found)
+        data = chosen
     exps = sorted({exp for by_exp in data.values() for exp in by_exp})
     if args.exp_names:
         for x in args.exp_names:

@@ -141,6 +141,26 @@ def test_report_gives_the_same_from_the_export_as_from_the_run_folders(grid: Pat
             assert (reports["runs"] / name).read_bytes() == (reports["export"] / name).read_bytes(), (tag, name)
 
 
+def test_a_namespaced_env_id_reads_the_same_from_the_export_as_from_the_run_folder(tmp_path: Path):
+    """An export's header holds the env id as typed (MinAtar/Breakout-v1); its folder's name has "_" for "/".
+    Both sources give the typed id, and the same tables."""
+    runs = tmp_path / "grid" / "runs"
+    folder = "MinAtar_Breakout-v1__vsop__1__1700000001"
+    write_events(runs / folder, np.arange(30.0), 100)
+    with SummaryWriter(str(runs / folder)) as writer:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n|env_id|MinAtar/Breakout-v1|\n|seed|1|")
+    k = common.run_key("vsop_discrete.py", "vsop", None, "MinAtar/Breakout-v1", 1, [])
+    record = {"key": k, "status": "finished", "returncode": 0, "run_dir": folder, "duration_s": 5.0}
+    (runs / common.LEDGER_NAME).write_text(json.dumps(record) + "\n")
+    out = tmp_path / "export"
+    assert export.main([str(runs), "--out", str(out)]) == 0
+    tables = {}
+    for source, path in (("runs", runs), ("export", out)):
+        assert report.main([str(path), "--out", str(tmp_path / source), "--reps", "100", "--last-n", "5"]) == 0
+        tables[source] = (tmp_path / source / "final_scores_per_seed.csv").read_text()
+    assert tables["runs"] == tables["export"] and "\nMinAtar/Breakout-v1,vsop,1," in tables["export"]
+
+
 def test_a_long_run_exports_small(tmp_path: Path):
     """A 3M-step MuJoCo run of some 5,000 episodes is a few tens of kilobytes."""
     runs = tmp_path / "runs"

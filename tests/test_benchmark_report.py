@@ -38,10 +38,20 @@ def returns_of(env: str, exp: str, seed: int) -> np.ndarray:
 
 
 def write_run(
-    runs: Path, env: str, exp: str, seed: int, returns, t: int = 1700000000, step: int = STEP, sps_to: int = 0
+    runs: Path,
+    env: str,
+    exp: str,
+    seed: int,
+    returns,
+    t: int = 1700000000,
+    step: int = STEP,
+    sps_to: int = 0,
+    typed_env_id: str = "",
 ) -> Path:
     folder = runs / f"{env}__{exp}__{seed}__{t}"
     with SummaryWriter(str(folder)) as writer:
+        if typed_env_id:  # the table of args the scripts log at a run's start
+            writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n|exp_name|{exp}|\n|env_id|{typed_env_id}|")
         for i, r in enumerate(returns):
             writer.add_scalar("charts/episodic_return", float(r), (i + 1) * step)
             writer.add_scalar("charts/episodic_length", 10.0, (i + 1) * step)
@@ -573,16 +583,31 @@ def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
     assert rc == 2 and err.strip().count("\n") == 0 and "--rank-p must be between 0 and 1" in err
 
 
-def test_env_ids_take_a_namespaced_id_as_typed(tmp_path):
-    """The scripts write MinAtar/Breakout-v1's run folder as MinAtar_Breakout-v1__...: --env-ids takes either."""
+def test_a_namespaced_env_id_is_reported_as_the_run_typed_it_and_env_ids_take_either_form(tmp_path):
+    """The scripts write MinAtar/Breakout-v1's run folder as MinAtar_Breakout-v1__...; the tables name the env
+    as the run's hyperparameters text records it, an id with "_" of its own stays as it is, a folder without the
+    text (older runs) keeps its name's form, and --env-ids takes an id as typed or in its folder's form."""
     runs = tmp_path / "runs"
-    for env in ("MinAtar_Breakout-v1", "Hopper-v4"):
-        write_run(runs, env, "alpha", 1, returns_of("Hopper-v4", "alpha", 1))
+    write_run(
+        runs, "MinAtar_Breakout-v1", "alpha", 1, returns_of("Hopper-v4", "alpha", 1), typed_env_id="MinAtar/Breakout-v1"
+    )
+    write_run(
+        runs, "MinAtar_Breakout-v1", "alpha", 2, returns_of("Hopper-v4", "alpha", 2), typed_env_id="MinAtar/Breakout-v1"
+    )
+    write_run(runs, "Toy_Env-v0", "alpha", 1, returns_of("Hopper-v4", "alpha", 1), typed_env_id="Toy_Env-v0")
+    write_run(runs, "MinAtar_Asterix-v1", "alpha", 1, returns_of("Hopper-v4", "alpha", 1))
+    write_run(runs, "Hopper-v4", "alpha", 1, returns_of("Hopper-v4", "alpha", 1))
     common = ["--reps", str(REPS), "--poi-reps", str(POI_REPS)]
+    rc, _, err = run_report([str(runs), "--out", str(tmp_path / "all"), *common])
+    assert rc == 0, err
+    rows = read_csv(tmp_path / "all" / "final_scores.csv")
+    assert sorted(r["env_id"] for r in rows) == ["Hopper-v4", "MinAtar/Breakout-v1", "MinAtar_Asterix-v1", "Toy_Env-v0"]
+    assert next(r for r in rows if r["env_id"] == "MinAtar/Breakout-v1")["num_seeds"] == "2"  # one env, not two
+    assert (tmp_path / "all" / "curves_MinAtar_Breakout-v1.png").is_file()
     for typed in ("MinAtar/Breakout-v1", "MinAtar_Breakout-v1"):
         out = tmp_path / typed.replace("/", "-")
         rc, _, err = run_report([str(runs), "--out", str(out), "--env-ids", typed, *common])
         assert rc == 0, err
-        assert [r["env_id"] for r in read_csv(out / "final_scores_per_seed.csv")] == ["MinAtar_Breakout-v1"]
+        assert [r["env_id"] for r in read_csv(out / "final_scores_per_seed.csv")] == ["MinAtar/Breakout-v1"] * 2
     rc, _, err = run_report([str(runs), "--out", str(tmp_path / "x"), "--env-ids", "MinAtar/Pong-v1", "Hopper-v4"])
     assert rc == 0 and "--env-ids: no runs of MinAtar/Pong-v1" in err

@@ -13,6 +13,7 @@ import gymnasium as gym
 import pytest
 import torch
 
+from benchmark.common import read_env_id
 from tests.harness import ROOT, load_script, run_dirs, run_in_process, scalars
 from tests.test_continuous_runs import LOGGED
 
@@ -102,6 +103,7 @@ def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tm
     assert f"iteration 2/2, global_step={steps}" in out and "eval: mean episodic_return=" in out
     (run_dir,) = run_dirs(tmp_path)
     assert run_dir.name.startswith("MinAtar_Breakout-v1__vsop__1__")
+    assert read_env_id(run_dir) == "MinAtar/Breakout-v1"  # what report.py names the env by
     logged = scalars(run_dir)
     assert LOGGED <= set(logged)
     assert [step for step, _ in logged["charts/learning_rate"]] == [steps // 2, steps]
