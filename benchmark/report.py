@@ -436,19 +436,29 @@ def plot_curves(
 ) -> None:
     import matplotlib.pyplot as plt
 
+    fig = curve_figure(title, curves, ylabel)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def curve_figure(title: str, curves: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None, int]], ylabel: str):
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6, 4))
     for exp, (grid, mean, ci, n) in curves.items():
         (line,) = ax.plot(grid, mean, label=f"{exp} (n={n})", marker="o" if len(grid) == 1 else None)
         if ci is not None:
             ax.fill_between(grid, ci[0], ci[1], color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set_title(title)
+    shown = ax.set_title(title)
     ax.set_xlabel("global step")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    if shown.get_window_extent(fig.canvas.get_renderer()).width > fig.bbox.width:
+        shown.set_text(title.replace(": ", ":\n", 1))  # a long env id: the counts on a line of their own
+        fig.tight_layout()
+    return fig
 
 
 def overlapping_tick_labels(fig) -> list[tuple[str, str]]:

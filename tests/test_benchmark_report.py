@@ -405,6 +405,24 @@ def test_aggregate_plot_tick_labels_do_not_overlap():
     assert report.overlapping_tick_labels(report.plot_aggregate(points, cis, exps)) == []
 
 
+def test_a_long_curve_title_stays_inside_its_figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    grid = np.linspace(0, 500_000, 5)
+    curves = {"vsop": (grid, grid / 1000, None, 10), "ppo": (grid, grid / 2000, None, 10)}
+    for title in (
+        "MountainCarContinuous-v0: 499,712-500,000 steps, 10 seeds per exp name",
+        "Toy-v0: 600 steps, 2 seeds",
+    ):
+        fig = report.curve_figure(title, curves, "episodic return")
+        fig.canvas.draw()
+        shown = fig.axes[0].title
+        box = shown.get_window_extent(fig.canvas.get_renderer())
+        assert 0 <= box.x0 and box.x1 <= fig.bbox.width and box.y1 <= fig.bbox.height, title
+        assert shown.get_text().replace("\n", " ") == title
+
+
 def test_refuses_to_overwrite(report_out, capsys):
     _, out, _, argv, _ = report_out
     before = (out / "final_scores.csv").read_bytes()
