@@ -55,7 +55,7 @@ Written to `--out` (an existing file there is only replaced with `--overwrite`):
                      have (also in aggregate.md);
   rank_scores.md     with `--rank-scores`: the rank scores of the paper's
   rank_scores.csv    Table 9.  Per env, each pair of exp names is compared by a
-                     paired t-test (scipy.stats.ttest_rel, two-sided) on the
+  paired_t_tests.csv paired t-test (scipy.stats.ttest_rel, two-sided) on the
                      final scores of the seeds both have, paired by seed number;
                      p < `--rank-p` (default 0.1) is a difference.  An exp name's
                      rank is 1 + the number of exp names significantly better
@@ -65,7 +65,9 @@ Written to `--out` (an existing file there is only replaced with `--overwrite`):
                      authors' notebooks hold the scores, not this ranking).  A pair
                      with fewer than 2 seeds in common is not tested (no
                      difference), and the table says so.  Then each exp name's
-                     average rank over the envs it ran on.
+                     average rank over the envs it ran on, and every pair's
+                     test: seeds, mean difference and p-value (the p-values the
+                     paper's Figures 11-13 give in brackets).
 A short summary (per env the final score and AUC of each exp name, the IQM,
 P(A > B), the average ranks) goes to stdout.  What makes numbers less than they look is warned
 about on stderr and marked in the tables: a seed with fewer than `--last-n`
@@ -814,9 +816,11 @@ def plot_improvement(pair: str, p: float, ci: tuple[float, float]):
     return ax
 
 
-def rank_env(per_exp: dict[str, dict[int, float]], p_value: float) -> tuple[dict[str, int], set[frozenset]]:
-    """Ranks of one env's exp names from their final scores by seed ({exp: {seed: score}}), and the pairs
-    not tested (fewer than 2 seeds in common).
+def rank_env(
+    per_exp: dict[str, dict[int, float]], p_value: float
+) -> tuple[dict[str, int], set[frozenset], list[tuple[str, str, int, float, float]]]:
+    """Ranks of one env's exp names from their final scores by seed ({exp: {seed: score}}), the pairs
+    not tested (fewer than 2 seeds in common), and the tests: (a, b, shared seeds, mean a - b, p).
 
     An exp name's rank is 1 + the number of others whose paired t-test over the shared seeds gives
     p < p_value with a higher mean."""
@@ -824,6 +828,7 @@ def rank_env(per_exp: dict[str, dict[int, float]], p_value: float) -> tuple[dict
 
     better: dict[str, int] = {x: 0 for x in per_exp}
     untested: set[frozenset] = set()
+    tests = []
     names = list(per_exp)
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
@@ -834,11 +839,12 @@ def rank_env(per_exp: dict[str, dict[int, float]], p_value: float) -> tuple[dict
             xa = np.array([per_exp[a][s] for s in shared])
             xb = np.array([per_exp[b][s] for s in shared])
             diff = float(np.mean(xa - xb))
-            if diff == 0.0:  # equal means; also where every pair is equal, whose t-test is undefined
-                continue
-            if stats.ttest_rel(xa, xb).pvalue < p_value:
+            # equal on every seed: the t-test is undefined (nan), and there is no difference
+            p = float(stats.ttest_rel(xa, xb).pvalue) if np.any(xa != xb) else float("nan")
+            tests.append((a, b, len(shared), diff, p))
+            if diff != 0.0 and p < p_value:
                 better[b if diff > 0 else a] += 1
-    return {x: 1 + n for x, n in better.items()}, untested
+    return {x: 1 + n for x, n in better.items()}, untested, tests
 
 
 def average_ranks(ranks: dict[str, dict[str, int]], exps: list[str]) -> dict[str, float]:
@@ -856,6 +862,7 @@ def write_rank_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: lis
     ranks: dict[str, dict[str, int]] = {}
     notes: list[str] = []
     rows = []
+    test_rows = []
     for env, by_exp in scores.items():
         per_exp = {x: {r.name.seed: float(f) for r, f in zip(s.runs, s.finals)} for x, s in by_exp.items()}
         every = set().union(*per_exp.values())
@@ -866,7 +873,8 @@ def write_rank_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: lis
                     f"{env} {x}: lacks seed {missing}, which other exp names have;"
                     " its t-tests use the seeds each pair shares"
                 )
-        ranks[env], untested = rank_env(per_exp, args.rank_p)
+        ranks[env], untested, tests = rank_env(per_exp, args.rank_p)
+        test_rows += [[env, a, b, n, diff, p] for a, b, n, diff, p in tests]
         for pair in sorted(sorted(p) for p in untested):
             notes.append(
                 f"{env}: {pair[0]} and {pair[1]} share fewer than 2 seeds; not tested, taken as no difference."
@@ -878,6 +886,11 @@ def write_rank_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: lis
     average = average_ranks(ranks, exps)
     rows += [["average", x, "", _num(average[x]), ""] for x in exps if x in average]
     write_csv(out / "rank_scores.csv", ["env_id", "exp_name", "num_seeds", "rank", "untested_against"], rows)
+    write_csv(
+        out / "paired_t_tests.csv",
+        ["env_id", "a", "b", "num_seeds", "mean_a_minus_b", "p_value"],
+        [row[:4] + [_num(row[4]), _num(row[5])] for row in test_rows],
+    )
     envs = list(scores)
     md_rows = [
         [x]
@@ -893,6 +906,14 @@ def write_rank_scores(out: Path, scores: dict[str, dict[str, Scores]], exps: lis
         " lower is better. Average: over the envs an exp name ran on.\n\n"
         + md_table(["exp"] + envs + ["average rank"], md_rows)
         + ("\n" + "\n\n".join(notes) + "\n" if notes else "")
+        + "\n## Paired t-tests\n\n"
+        + md_table(
+            ["env", "a", "b", "seeds", "mean a - b", "p"],
+            [
+                [env, a, b, str(n), f"{diff:.1f}", "-" if np.isnan(p) else f"{p:.3g}"]
+                for env, a, b, n, diff, p in test_rows
+            ],
+        )
     )
     (out / "rank_scores.md").write_text(md)
     shown = ", ".join(f"{x} {average[x]:.2f}" for x in exps if x in average)
@@ -994,7 +1015,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.compare:
         names += ["probability_of_improvement.png", "probability_of_improvement.csv"]
     if args.rank_scores:
-        names += ["rank_scores.md", "rank_scores.csv"]
+        names += ["rank_scores.md", "rank_scores.csv", "paired_t_tests.csv"]
     if not args.overwrite:
         refuse_overwrite([out / f"curves_{safe_filename(env)}.png" for env in envs] + [out / n for n in names])
     out.mkdir(parents=True, exist_ok=True)

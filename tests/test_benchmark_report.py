@@ -525,9 +525,20 @@ def test_rank_env_ties_share_a_rank_and_the_next_skips():
         "d": [0.0, 1.3, 1.8, 3.5],  # below the other three
     }
     per_exp = {x: dict(zip(seeds, v)) for x, v in scores.items()}
-    ranks, untested = report.rank_env(per_exp, 0.1)
+    ranks, untested, tests = report.rank_env(per_exp, 0.1)
     assert ranks == {"a": 1, "b": 1, "c": 3, "d": 4}
     assert untested == set()
+    # every pair once, in order, with its seeds, mean difference and scipy's p
+    assert [(a, b, n) for a, b, n, _, _ in tests] == [
+        ("a", "b", 4),
+        ("a", "c", 4),
+        ("a", "d", 4),
+        ("b", "c", 4),
+        ("b", "d", 4),
+        ("c", "d", 4),
+    ]
+    a, b, _, diff, p = tests[0]
+    assert diff == pytest.approx(-0.075) and p == pytest.approx(scipy.stats.ttest_rel(scores[a], scores[b]).pvalue)
     # the threshold is a flag: at p < 0.5, b's edge over a (mean 11.575 against 11.5, p = 0.32) counts
     assert scipy.stats.ttest_rel(scores["a"], scores["b"]).pvalue == pytest.approx(0.319, abs=1e-3)
     assert report.rank_env(per_exp, 0.5)[0] == {"a": 2, "b": 1, "c": 3, "d": 4}
@@ -539,11 +550,14 @@ def test_rank_env_pairs_by_seed_and_skips_pairs_without_two_shared_seeds():
     a = {1: 1.0, 2: 5.0, 3: 9.0, 4: 13.0}
     b = {4: 11.9, 3: 8.1, 2: 3.9, 1: 0.1}
     lone = {7: 100.0}  # no seed shared with the others: no test, so no difference
-    ranks, untested = report.rank_env({"a": a, "b": b, "lone": lone}, 0.1)
+    ranks, untested, tests = report.rank_env({"a": a, "b": b, "lone": lone}, 0.1)
     assert ranks == {"a": 1, "b": 2, "lone": 1}
     assert untested == {frozenset(("a", "lone")), frozenset(("b", "lone"))}
+    assert [(x, y, n) for x, y, n, _, _ in tests] == [("a", "b", 4)] and tests[0][3] == pytest.approx(1.0)
     # equal scores on every seed: the t-test is undefined (nan), taken as no difference
-    assert report.rank_env({"a": a, "same": dict(a)}, 0.1) == ({"a": 1, "same": 1}, set())
+    ranks, untested, tests = report.rank_env({"a": a, "same": dict(a)}, 0.1)
+    assert (ranks, untested) == ({"a": 1, "same": 1}, set())
+    assert tests[0][:4] == ("a", "same", 4, 0.0) and np.isnan(tests[0][4])
 
 
 def test_average_ranks_over_the_envs_each_exp_ran_on():
@@ -555,10 +569,15 @@ def test_rank_scores_of_the_fixture_match_scipy(report_out):
     _, out, _, _, _ = report_out
     rows = {(r["env_id"], r["exp_name"]): r for r in read_csv(out / "rank_scores.csv")}
     expected = {}
+    tests = {r["env_id"]: r for r in read_csv(out / "paired_t_tests.csv")}
     for env in ENVS + ["Nowhere-v0"]:
         xa = [final(env, "alpha", s) for s in SEEDS]
         xb = [final(env, "beta", s) for s in SEEDS]
-        significant = scipy.stats.ttest_rel(xa, xb).pvalue < 0.1
+        p = scipy.stats.ttest_rel(xa, xb).pvalue
+        significant = p < 0.1
+        assert (tests[env]["a"], tests[env]["b"], tests[env]["num_seeds"]) == ("alpha", "beta", "3")
+        assert float(tests[env]["p_value"]) == pytest.approx(p)
+        assert float(tests[env]["mean_a_minus_b"]) == pytest.approx(np.mean(xa) - np.mean(xb))
         expected[env] = {"alpha": 1, "beta": 2 if significant and np.mean(xa) > np.mean(xb) else 1}
         for exp in EXPS:
             assert int(rows[(env, exp)]["rank"]) == expected[env][exp]
@@ -567,6 +586,8 @@ def test_rank_scores_of_the_fixture_match_scipy(report_out):
         assert float(rows[("average", exp)]["rank"]) == pytest.approx(np.mean([r[exp] for r in expected.values()]))
     md = (out / "rank_scores.md").read_text()
     assert "| exp | Hopper-v4 | Nowhere-v0 | Walker2d-v4 | average rank |" in md
+    assert "| env | a | b | seeds | mean a - b | p |" in md
+    assert f"| Hopper-v4 | alpha | beta | 3 | {float(tests['Hopper-v4']['mean_a_minus_b']):.1f} |" in md
 
 
 def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
@@ -594,6 +615,13 @@ def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
     assert float(rows[("average", "low")]["rank"]) == 2.0 and float(rows[("average", "mid")]["rank"]) == 1.0
     md = (out / "rank_scores.md").read_text()
     assert "| mid | - | 1 | 1.00 |" in md
+    # a pair without two shared seeds has no test row; Acrobot's pair has its p of 0.016
+    tests = read_csv(out / "paired_t_tests.csv")
+    assert [(r["env_id"], r["a"], r["b"]) for r in tests] == [
+        ("Acrobot-v1", "high", "low"),
+        ("CartPole-v1", "high", "low"),
+    ]
+    assert float(tests[0]["p_value"]) == pytest.approx(scipy.stats.ttest_rel([-91.0, -81.0], [-291.0, -271.0]).pvalue)
     assert "CartPole-v1: high and mid share fewer than 2 seeds; not tested, taken as no difference." in md
     assert "average rank (paired t-test, p < 0.1, over 2 envs): high 1.00, mid 1.00, low 2.00" in stdout
     # the flag's bad value is one line
