@@ -15,7 +15,7 @@
 # then export the finished runs (small CSVs, to keep) and report them:
 #   uv run python benchmark/export.py grids/mujoco_3m/runs --out benchmark/results/mujoco_3m/runs
 #   uv run python benchmark/report.py benchmark/results/mujoco_3m/runs --out benchmark/results/mujoco_3m \
-#       --compare vsop_continuous ppo_continuous --overwrite
+#       --exp-names vsop_continuous ppo_continuous --compare vsop_continuous ppo_continuous --rank-scores --overwrite
 #
 # Stopped (Ctrl-C, or SIGTERM from a scheduler), the runs save a checkpoint; the same command
 # started again continues them and skips the finished ones, and on any machine it skips the runs
