@@ -572,11 +572,20 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
         ("Walker2d-v4", "vsop_continuous"),
         ("Walker2d-v4", "ppo_continuous"),
     ]
-    # the runs already exported to the committed results are not run again
+    # the runs already exported to the committed results are not run again; the folder also holds the
+    # other scripts' runs (SCRIPTS=...), which belong to their own grid and are skipped there
     committed = ROOT / "benchmark" / "results" / "mujoco_3m" / "runs"
-    exported = len(list(committed.glob("*.csv.gz"))) if committed.is_dir() else 0
-    assert f", {exported} exported to benchmark/results/mujoco_3m/runs, " in result.stdout
-    assert sum(c.startswith("# exported, would skip: ") for c in commands) == exported
+    for scripts in ("vsop_continuous.py ppo_continuous.py", "a3c_continuous.py vsppo_continuous.py"):
+        stems = {name.removesuffix(".py") for name in scripts.split()}
+        result = subprocess.run(
+            cmd, capture_output=True, text=True, env={**env, "SCRIPTS": scripts}, timeout=60, cwd=tmp_path
+        )
+        assert result.returncode == 0, result.stderr
+        files = committed.glob("*.csv.gz") if committed.is_dir() else []
+        exported = sum(f.name.split("__")[1] in stems for f in files)
+        summary = f"18 runs in the grid, 0 already finished, {exported} exported to benchmark/results/mujoco_3m/runs, "
+        assert summary in result.stdout
+        assert result.stdout.count("# exported, would skip: ") == exported
 
 
 def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Path):
