@@ -146,6 +146,8 @@ class Args:
     """normalise observations by running mean and variance (clipped to +-10)"""
     norm_reward: bool = True
     """scale rewards by the running std of the discounted return (clipped to +-10)"""
+    clip_action: bool = True
+    """clip actions to the action box before the env sees them; --no-clip-action hands the env the raw sample"""
     bootstrap_truncated: bool = False
     """bootstrap truncated episodes with the critic's value of the final observation instead of treating them as ends"""
 
@@ -955,7 +957,8 @@ def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, ev
         if video_dir and idx == 0:
             record = (lambda episode: episode < args.eval_episodes) if evaluation else None  # None: capped cubic
             env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=record)
-        env = gym.wrappers.ClipAction(env)
+        if args.clip_action:
+            env = gym.wrappers.ClipAction(env)
         if args.norm_obs:
             env = gym.wrappers.NormalizeObservation(env)
             env = gym.wrappers.TransformObservation(env, lambda obs: np.clip(obs, -10, 10), env.observation_space)

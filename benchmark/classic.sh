@@ -26,7 +26,8 @@
 # (130, then 2, then 1 some runs failed, then 75 some were stopped from outside, then 0).
 #
 # Arguments before `--` go to run.py, those after it to every training run (after this preset's
-# --no-cuda; the budget is the configs' total_timesteps, e.g. `-- --total-timesteps 100000` overrides it).
+# --no-cuda, and for the continuous scripts --no-clip-action; the budget is the configs' total_timesteps, e.g.
+# `-- --total-timesteps 100000` overrides it). An empty DISCRETE_ENV_IDS or CONTINUOUS_ENV_IDS leaves that family out.
 # PYTHON picks the interpreter (default: python, e.g. under `uv run`).
 set -euo pipefail
 
@@ -55,8 +56,15 @@ for seed in $SEEDS; do
     for family in discrete continuous; do
         if [[ $family == discrete ]]; then
             env_ids=$DISCRETE_ENV_IDS
+            family_args=()
         else
             env_ids=$CONTINUOUS_ENV_IDS
+            # the authors' gymnax envs get the raw Gaussian sample: MountainCarContinuous charges its action
+            # cost on it, and both envs clip the force or torque they apply themselves
+            family_args=(--no-clip-action)
+        fi
+        if [[ -z ${env_ids// /} ]]; then
+            continue
         fi
         for method in $METHODS; do
             status=0
@@ -69,7 +77,7 @@ for seed in $SEEDS; do
                 --env-ids $env_ids \
                 --seeds "$seed" \
                 ${tool_args[@]+"${tool_args[@]}"} \
-                -- --no-cuda ${run_args[@]+"${run_args[@]}"} || status=$?
+                -- --no-cuda ${family_args[@]+"${family_args[@]}"} ${run_args[@]+"${run_args[@]}"} || status=$?
             statuses+=("$status")
             if [[ $status == 130 || $status == 2 ]]; then
                 exit "$status"

@@ -604,8 +604,10 @@ def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Pa
         exp = c.split("--exp-name ")[1].split()[0]
         runs.append((script, config.parent.name, config.name, exp, c.split("--env-id ")[1].split()[0]))
         assert c.split("--seed ")[1].split()[0] in {"1", "2", "3"}
-        # the budget is the config's; flags after `--` come after the preset's own
-        assert c.endswith("--no-cuda --num-envs 2)")
+        # the budget is the config's; flags after `--` come after the preset's own; the continuous scripts hand
+        # the env the raw action, as the authors' gymnax envs get it (the README's row on MountainCarContinuous)
+        own = "--no-cuda --no-clip-action" if "_continuous.py" in c else "--no-cuda"
+        assert c.endswith(f"{own} --num-envs 2)")
     families = {"CartPole-v1": "discrete", "Acrobot-v1": "discrete"}
     families |= {"Pendulum-v1": "continuous", "MountainCarContinuous-v0": "continuous"}
     for script, folder, config, exp, env_id in runs:
@@ -627,6 +629,11 @@ def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Pa
     del env["SEEDS"]
     default = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
     assert default.returncode == 0 and default.stdout.count("2 runs in the grid") == 8 * 10
+    # an empty env list leaves its family out: the continuous column alone
+    env |= {"SEEDS": "1", "DISCRETE_ENV_IDS": "", "CONTINUOUS_ENV_IDS": "MountainCarContinuous-v0"}
+    one = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+    assert one.returncode == 0 and one.stdout.count("1 runs in the grid") == 4, one.stderr
+    assert one.stdout.count("--env-id MountainCarContinuous-v0 ") == 4
 
 
 @pytest.mark.parametrize(

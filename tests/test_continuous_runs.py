@@ -415,3 +415,28 @@ def test_classic_control_presets_run_on_pendulum(tmp_path, capsys, config):
     assert f"iteration 2/2, global_step={steps}" in capsys.readouterr().out
     (run_dir,) = run_dirs(tmp_path)
     assert run_dir.name.startswith(f"Pendulum-v1__{config}__1__")  # the config's name is the exp name
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_no_clip_action_hands_the_env_the_raw_action(script):
+    """The README's row on MountainCarContinuous: with --no-clip-action its action cost -0.1 a^2 is charged on the
+    raw sample (the authors' gymnax env does so), with ClipAction on the clipped one; the force the car feels is
+    clipped either way. Pendulum clips its torque before its cost, so there the flag changes nothing."""
+    module = MODULES[script]
+
+    def step(env_id, clip_action, action):
+        env = module.make_env(env_id, 1, module.Args(clip_action=clip_action, norm_obs=False, norm_reward=False))()
+        env.reset(seed=0)
+        obs, reward, *_ = env.step(np.array([action], dtype=np.float32))
+        env.close()
+        return obs, reward
+
+    raw_obs, raw_reward = step("MountainCarContinuous-v0", False, 3.0)
+    clipped_obs, clipped_reward = step("MountainCarContinuous-v0", True, 3.0)
+    assert raw_reward == pytest.approx(-0.9) and clipped_reward == pytest.approx(-0.1)
+    assert (raw_obs == clipped_obs).all()
+    for clip_action in (False, True):
+        obs, reward = step("Pendulum-v1", clip_action, 5.0)
+        at_bound_obs, at_bound_reward = step("Pendulum-v1", True, 2.0)
+        assert reward == at_bound_reward and (obs == at_bound_obs).all()
+    assert module.Args().clip_action  # MuJoCo's default: the authors' torch scripts clip
