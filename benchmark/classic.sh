@@ -34,8 +34,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
 METHODS=${METHODS:-"vsop ppo a3c dpo"}
-DISCRETE_ENV_IDS=${DISCRETE_ENV_IDS:-"CartPole-v1 Acrobot-v1"}
-CONTINUOUS_ENV_IDS=${CONTINUOUS_ENV_IDS:-"Pendulum-v1 MountainCarContinuous-v0"}
+DISCRETE_ENV_IDS=${DISCRETE_ENV_IDS-"CartPole-v1 Acrobot-v1"}
+CONTINUOUS_ENV_IDS=${CONTINUOUS_ENV_IDS-"Pendulum-v1 MountainCarContinuous-v0"}
 SEEDS=${SEEDS:-"1 2 3 4 5 6 7 8 9 10"}
 
 tool_args=()

@@ -633,7 +633,7 @@ def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Pa
     env |= {"SEEDS": "1", "DISCRETE_ENV_IDS": "", "CONTINUOUS_ENV_IDS": "MountainCarContinuous-v0"}
     one = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
     assert one.returncode == 0 and one.stdout.count("1 runs in the grid") == 4, one.stderr
-    assert one.stdout.count("--env-id MountainCarContinuous-v0 ") == 4
+    assert one.stdout.count("--env-id MountainCarContinuous-v0 ") == 4 and "CartPole" not in one.stdout
 
 
 @pytest.mark.parametrize(
