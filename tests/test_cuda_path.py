@@ -140,11 +140,11 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
     torch._dynamo.reset()  # nothing compiled before in this process is reused
     args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
     loss_fn = vsop.compile_loss(args, torch.device("cpu"))
-    assert loss_fn is not vsop.minibatch_loss and capsys.readouterr().err == ""
+    assert loss_fn is not vsop.minibatch_loss and compile_warnings(capsys) == []
 
     agent, *minibatch = vsop_minibatch(args)
     first = loss_fn(agent, *minibatch, args)
-    (warning,) = capsys.readouterr().err.splitlines()
+    (warning,) = compile_warnings(capsys)
     assert warning.startswith("warning: torch.compile failed (") and "InvalidCxxCompiler" in warning
     assert warning.endswith(
         "running uncompiled (it needs a C compiler and Python's headers on CUDA, "
@@ -155,8 +155,14 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
     assert all(torch.equal(a, b) for a, b in zip(first, eager))  # the same call, uncompiled
     first[0].backward()
     loss_fn(agent, *minibatch, args)
-    assert capsys.readouterr().err == ""  # warned once; no second attempt
+    assert compile_warnings(capsys) == []  # warned once; no second attempt
     torch._dynamo.reset()
+
+
+def compile_warnings(capsys) -> list[str]:
+    """The script's compile warnings on stderr since the last call; whatever else torch or an earlier test in
+    this worker writes there (a deprecation notice, a logger's line) is not this test's business."""
+    return [line for line in capsys.readouterr().err.splitlines() if "torch.compile" in line]
 
 
 # ---------------------------------------------------------------- the update's finiteness check
