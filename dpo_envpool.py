@@ -313,8 +313,9 @@ def collect_rollout(
 
     A step that EnvPool spends resetting an env (the step after the end of its episode) is no transition and
     is left out, so an env with a reset in the rollout takes one step more; an env that has its num_steps
-    already steps on (its surplus steps are not used). timings["env"] and timings["act"] add the seconds
-    spent in EnvPool's step (with the normalisation) and in acting (the forward pass and the bookkeeping).
+    waits (EnvPool steps only the others), so that every transition an env makes is in a batch. timings["env"]
+    and timings["act"] add the seconds spent in EnvPool's step (with the normalisation) and in acting (the
+    forward pass and the bookkeeping).
     """
     T, E = args.num_steps, args.num_envs
     obs = torch.empty((T, E, envs.obs_dim), device=device)
@@ -328,12 +329,13 @@ def collect_rollout(
         current = envs.obs
         action, mean = agent.act(current)
         # record before stepping: the step replaces envs.obs and envs.resetting
-        record = (~envs.resetting & (count < T)).nonzero().squeeze(1)
+        active = count < T
+        record = (~envs.resetting & active).nonzero().squeeze(1)
         rows = count[record]
         obs[rows, record], actions[rows, record], means[rows, record] = current[record], action[record], mean[record]
-        action_np = action.cpu().numpy()
+        action_np, active_np = action.cpu().numpy(), active.nonzero().squeeze(1).cpu().numpy()
         stepped = time.perf_counter()
-        reward, done, episodes = envs.step(action_np)
+        reward, done, episodes = envs.step(action_np, active_np)
         env_seconds += time.perf_counter() - stepped
         rewards[rows, record], dones[rows, record] = reward[record], done[record].float()
         count[record] += 1
@@ -875,20 +877,32 @@ class EnvPoolVector:
         return self.obs
 
     def normalize(self, obs: np.ndarray) -> torch.Tensor:
-        x = torch.as_tensor(obs, dtype=torch.float64, device=self.device).reshape(self.num_envs, -1)
+        x = torch.as_tensor(obs, dtype=torch.float64, device=self.device).reshape(len(obs), -1)
         if self.norm_obs:
             self.obs_rms.update(x)
             x = (x - self.obs_rms.mean) / torch.sqrt(self.obs_rms.var + 1e-8)
         return x.float()
 
-    def step(self, actions: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, list[tuple[float, int]]]:
-        """Step every env; returns the (scaled) rewards, the ends of episodes and the finished episodes' raw
-        (return, length); on a reset step the reward is 0 and no episode ends. The observations are in .obs."""
-        obs, reward, terminated, truncated, _ = self.env.step(np.clip(actions, self.low, self.high))
-        self.obs = self.normalize(obs)
-        valid = ~self.resetting
-        done = torch.as_tensor(np.logical_or(terminated, truncated), device=self.device) & valid
-        reward = torch.as_tensor(reward, dtype=torch.float64, device=self.device) * valid
+    def step(
+        self, actions: np.ndarray, env_ids: np.ndarray | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, list[tuple[float, int]]]:
+        """Step the envs env_ids (default: every env) with their rows of actions, the others wait; returns every
+        env's (scaled) reward and end of episode (0 for an env that waited or reset) and the finished episodes'
+        raw (return, length). The observations are in .obs."""
+        env_ids = np.arange(self.num_envs) if env_ids is None else env_ids
+        obs, reward, terminated, truncated, info = self.env.step(
+            np.clip(actions[env_ids], self.low, self.high), env_ids
+        )
+        ids = torch.as_tensor(info["env_id"], dtype=torch.long, device=self.device)  # the order EnvPool answers in
+        self.obs = self.obs.index_put((ids,), self.normalize(obs))
+        valid = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device).index_fill_(0, ids, True)
+        valid &= ~self.resetting
+        ended = torch.as_tensor(np.logical_or(terminated, truncated), device=self.device)
+        done = torch.zeros_like(valid).index_put_((ids,), ended) & valid
+        reward = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device).index_put_(
+            (ids,), torch.as_tensor(reward, dtype=torch.float64, device=self.device)
+        )
+        reward = reward * valid
         self.episode_return += reward
         self.episode_length += valid
         episodes = list(zip(self.episode_return[done].tolist(), self.episode_length[done].tolist()))
@@ -899,7 +913,7 @@ class EnvPoolVector:
             self.discounted_return = torch.where(valid, discounted, self.discounted_return)
             self.return_rms.update(self.discounted_return[valid])
             reward = reward / torch.sqrt(self.return_rms.var + 1e-8)
-        self.resetting = done
+        self.resetting = self.resetting.index_put((ids,), done[ids])
         return reward.float(), done, episodes
 
     def close(self) -> None:

@@ -153,20 +153,28 @@ def test_gae_in_torch_hand_computed_with_a_done_in_the_middle():
 # ---------------------------------------------------------------- EnvPool's reset steps and normalisation
 
 
+def rollout_on(fake: FakeMujoco, script=vsop, num_steps: int = 4, rollouts: int = 1, **overrides):
+    """rollouts rollouts of a small agent on the fake, and the episodes they logged."""
+    args = make_args(script, num_envs=fake.num_envs, num_steps=num_steps, width=8, **overrides)
+    envs = script.EnvPoolVector(fake, fake.num_envs, args, torch.device("cpu"))
+    envs.reset()
+    agent = script.Agent(3, 2, args)
+    episodes, timings = [], dict.fromkeys(("env", "act"), 0.0)
+    with torch.inference_mode():
+        batches = [
+            script.collect_rollout(
+                agent, envs, args, torch.device("cpu"), lambda *episode: episodes.append(episode), timings
+            )
+            for _ in range(rollouts)
+        ]
+    return batches, episodes, timings
+
+
 def test_no_reset_step_enters_the_batch_and_episodes_are_raw():
     """README, "Differences from the authors' code", `*_envpool.py`: the rows "reset steps", "episodes logged" and
     "action clipping"."""
-    lengths = [2, 3, 5]
-    fake = FakeMujoco(lengths)
-    args = make_args(num_envs=3, num_steps=4, norm_obs=False, norm_reward=True, width=8)
-    envs = vsop.EnvPoolVector(fake, 3, args, torch.device("cpu"))
-    envs.reset()
-    agent = vsop.Agent(3, 2, args)
-    episodes, timings = [], dict.fromkeys(("env", "act"), 0.0)
-    with torch.inference_mode():
-        batch = vsop.collect_rollout(
-            agent, envs, args, torch.device("cpu"), lambda *episode: episodes.append(episode), timings
-        )
+    fake = FakeMujoco([2, 3, 5])
+    (batch,), episodes, timings = rollout_on(fake, norm_obs=False, norm_reward=True)
     assert fake.reset_steps > 0
     t, env = batch.obs[..., 0].T, batch.obs[..., 1].T
     assert env.tolist() == [[0] * 4, [1] * 4, [2] * 4]
@@ -175,12 +183,82 @@ def test_no_reset_step_enters_the_batch_and_episodes_are_raw():
     assert t.tolist() == [[0, 1, 0, 1], [0, 1, 2, 0], [0, 1, 2, 3]]
     assert batch.dones.T.tolist() == [[0, 1, 0, 1], [0, 0, 1, 0], [0, 0, 0, 0]]
     assert batch.next_obs[:, 0].tolist() == [2, 1, 4]  # each env's observation after its 4th transition
-    # every finished episode, with its raw return L * (1 + e) and length L (env 2's ended in a surplus step, which
-    # is stepped, and logged, but not in the batch), and the rewards of the batch scaled
-    assert sorted((round(r, 6), n) for _, r, n in episodes) == [(2.0, 2), (2.0, 2), (6.0, 3), (15.0, 5)]
+    # env 2 had its 4 transitions after 4 steps and waited for the 5th, which the others' resets needed
+    assert [ids.tolist() for ids in fake.stepped] == [[0, 1, 2]] * 4 + [[0, 1]]
+    # every finished episode, with its raw return L * (1 + e) and length L, and the rewards of the batch scaled
+    assert sorted((round(r, 6), n) for _, r, n in episodes) == [(2.0, 2), (2.0, 2), (6.0, 3)]
     assert not torch.allclose(batch.rewards, torch.tensor([1.0, 2.0, 3.0]).expand(4, 3))
     assert all(np.abs(a).max() <= 1.0 for a in fake.actions)  # clipped to the action box
     assert timings["env"] > 0 and timings["act"] > 0
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_every_env_step_but_the_reset_steps_is_in_a_batch(algo):
+    """README, "Differences from the authors' code", `*_envpool.py`, "reset steps": no env steps past its
+    num_steps, so the steps counted (num_envs x num_steps a rollout) are every env step that is a transition, and
+    each env's transitions run on from one rollout to the next with no step left out."""
+    lengths, T, rollouts = [2, 3, 7, 20], 5, 4
+    fake = FakeMujoco(lengths)
+    batches, episodes, _ = rollout_on(fake, scripts[algo], num_steps=T, rollouts=rollouts, norm_obs=False)
+    stepped = sum(len(ids) for ids in fake.stepped)
+    assert stepped - fake.reset_steps == rollouts * T * len(lengths)
+    for e, length in enumerate(lengths):
+        t = torch.cat([b.obs[:, e, 0] for b in batches]).tolist()
+        assert t == [i % length for i in range(rollouts * T)]  # episode after episode, no transition skipped
+    # every episode that ended in a transition, and no other: none ended in a step that no batch holds
+    expected = [(length * (1 + e), length) for e, length in enumerate(lengths) for _ in range(rollouts * T // length)]
+    assert sorted((round(r), n) for _, r, n in episodes) == sorted(expected)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_values_for_gae_bootstrap_from_the_next_state_and_not_past_an_end(algo):
+    """Hand-made: V(obs) = obs[0] + 10 obs[1]; the state after step t is row t + 1, after the last row next_obs,
+    and its value is 0 where the episode ended at step t."""
+    script = scripts[algo]
+    obs = torch.tensor([[[1.0, 0.0], [2.0, 1.0]], [[3.0, 0.0], [4.0, 1.0]], [[5.0, 0.0], [6.0, 1.0]]])
+    dones = torch.tensor([[0.0, 1.0], [1.0, 0.0], [0.0, 0.0]])
+    next_obs = torch.tensor([[7.0, 0.0], [8.0, 1.0]])
+    batch = script.Batch(obs, torch.zeros(3, 2, 1), torch.zeros(3, 2), torch.zeros(3, 2), dones, next_obs)
+    seen = []
+
+    def value_fn(x):
+        seen.append(len(x))
+        return x[:, 0] + 10 * x[:, 1]
+
+    values, next_values = script.values_for_gae(batch, value_fn)
+    assert seen == [8]  # every state in one call
+    assert values.tolist() == [[1.0, 12.0], [3.0, 14.0], [5.0, 16.0]]
+    assert next_values.tolist() == [[3.0, 0.0], [0.0, 16.0], [7.0, 18.0]]
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_a_rollout_s_advantages_are_gae_cut_at_each_end(algo):
+    """A rollout on the fake with a critic fixed at V = 1.5: the advantages are GAE over the batch's rewards, with
+    no bootstrap from the state after a terminal step and the lambda-return cut there, worked out by hand."""
+    script, T, c = scripts[algo], 4, 1.5
+    fake = FakeMujoco([2, 3, 5])
+    args = make_args(script, num_envs=3, num_steps=T, width=8, norm_obs=False, norm_reward=False)
+    envs = script.EnvPoolVector(fake, 3, args, torch.device("cpu"))
+    envs.reset()
+    agent = script.Agent(3, 2, args)
+    last = [m for m in agent.critic.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_(), last.bias.fill_(c)
+    timings = dict.fromkeys(("env", "act", "values"), 0.0)
+    batch = script.rollout_and_advantages(agent, envs, args, torch.device("cpu"), lambda *_: None, timings)
+    gamma, lam = args.gamma, args.gae_lambda
+    # raw rewards 1 + e at every transition; episodes of env 0 end at its steps 1 and 3, of env 1 at step 2
+    assert batch.rewards.T.tolist() == [[1.0] * 4, [2.0] * 4, [3.0] * 4]
+    ends = {(0, 1), (0, 3), (1, 2)}
+    for e in range(3):
+        advantage = 0.0
+        for t in reversed(range(T)):
+            end = (e, t) in ends
+            delta = 1.0 + e + (0.0 if end else gamma * c) - c
+            advantage = delta + (0.0 if end else gamma * lam * advantage)
+            assert batch.advantages[t, e].item() == pytest.approx(advantage, rel=1e-5), (e, t)
+    torch.testing.assert_close(batch.values, torch.full((T, 3), c))
+    torch.testing.assert_close(batch.returns, batch.advantages + c)
 
 
 def pooled(batches: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

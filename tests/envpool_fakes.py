@@ -19,9 +19,11 @@ class FakeMujoco:
         self.reset_steps = 0  # how many steps were reset steps
         self.observations = []  # every batch of observations returned
         self.actions = []  # every batch of actions received
+        self.stepped = []  # the envs of every step
 
-    def observe(self) -> np.ndarray:
-        obs = np.stack([self.t, np.arange(self.num_envs), self.episode], axis=1).astype(np.float64)
+    def observe(self, ids: np.ndarray) -> np.ndarray:
+        """The observations of envs ids, recorded in that order."""
+        obs = np.stack([self.t, np.arange(self.num_envs), self.episode], axis=1).astype(np.float64)[ids]
         self.observations.append(obs)
         return obs
 
@@ -29,18 +31,26 @@ class FakeMujoco:
         self.t = np.zeros(self.num_envs, dtype=np.int64)
         self.episode = np.zeros(self.num_envs, dtype=np.int64)
         self.finished = np.zeros(self.num_envs, dtype=bool)
-        return self.observe(), {}
+        return self.observe(np.arange(self.num_envs)), {}
 
-    def step(self, actions: np.ndarray):
+    def step(self, actions: np.ndarray, env_id: np.ndarray | None = None):
+        """Step the envs env_id (default: all) with one row of actions each, as EnvPool: the others wait, and
+        the results are those of env_id's envs, in the order of info["env_id"] (here reversed, which EnvPool
+        is free to do)."""
+        ids = np.arange(self.num_envs) if env_id is None else np.asarray(env_id)
         self.actions.append(np.array(actions))
-        resetting = self.finished
+        self.stepped.append(ids)
+        resetting = self.finished[ids]
         self.reset_steps += int(resetting.sum())
-        self.t = np.where(resetting, 0, self.t + 1)
-        self.episode = self.episode + resetting
-        reward = np.where(resetting, 0.0, 1.0 + np.arange(self.num_envs))
-        terminated = ~resetting & (self.t == self.lengths)
-        self.finished = terminated
-        return self.observe(), reward, terminated, np.zeros(self.num_envs, dtype=bool), {}
+        self.t[ids] = np.where(resetting, 0, self.t[ids] + 1)
+        self.episode[ids] += resetting
+        reward = np.where(resetting, 0.0, 1.0 + ids)
+        terminated = ~resetting & (self.t[ids] == self.lengths[ids])
+        self.finished[ids] = terminated
+        order = ids.argsort()[::-1]
+        obs = self.observe(ids)[order]
+        truncated = np.zeros(len(ids), dtype=bool)
+        return obs, reward[order], terminated[order], truncated, {"env_id": ids[order].astype(np.int32)}
 
     def close(self):
         pass
