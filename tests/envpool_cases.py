@@ -62,7 +62,9 @@ def test_defaults_are_table_6_and_the_authors_brax_scripts(algo):
     assert a.norm_obs and a.norm_reward
     if algo in ("ppo", "dpo"):
         assert a.clip_coef == 0.2 and a.norm_adv
-        assert a.clip_vloss == (algo == "ppo")  # tune_dpo_mujoco.py: CLIP_VLOSS False
+        # README, "Differences from the authors' code", dpo_envpool.py's "value clipping": tune_dpo_mujoco.py's
+        # CLIP_VLOSS False, where dpo_mujoco_jax.py defaults to True
+        assert a.clip_vloss == (algo == "ppo")
     # their VSOP and A3C weigh mean((V - R)^2) by 0.5: 1.0 on these scripts' 0.5 * mean((V - R)^2)
     assert a.vf_coef == {"vsop": 1.0, "a3c": 1.0, "ppo": 0.5, "dpo": 0.5}[algo]
     if algo == "vsop":  # their Brax VSOP: no dropout, no spectral normalisation, plain Adam
@@ -92,6 +94,17 @@ def test_torch_and_envpool_each_get_every_core_by_default(algo):
     assert script.env_threads(dataclasses.replace(a, env_threads=3)) == 3
     with pytest.raises(script.UsageError, match="--torch-threads must not be negative, got -1"):
         script.validate_args(make_args(script, torch_threads=-1))
+
+
+def test_ppo_s_advantage_normalisation_divides_by_the_unbiased_std():
+    """README, "Differences from the authors' code", "advantage normalisation" (tests/test_discrete.py for the other
+    families; dpo_envpool.py's loss is dpo_continuous.py's, below)."""
+    ppo = scripts["ppo"]
+    ratios, adv = torch.tensor([1.1, 0.9, 1.0, 1.0], dtype=torch.float64), torch.tensor([1.0, 2.0, 3.0, 6.0]).double()
+    zeros = torch.zeros(4, dtype=torch.float64)
+    args = make_args(ppo, norm_adv=True, clip_coef=0.2, ent_coef=0.0)
+    _, pg, *_ = ppo.ppo_loss(ratios.log(), zeros, zeros, zeros, zeros, adv, zeros, args)
+    assert pg.item() == pytest.approx(-(ratios * (adv - 3.0) / (adv - 3.0).std()).mean().item(), rel=1e-6)
 
 
 def test_dpo_loss_is_dpo_continuous_s():

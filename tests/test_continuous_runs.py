@@ -419,9 +419,10 @@ def test_classic_control_presets_run_on_pendulum(tmp_path, capsys, config):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_no_clip_action_hands_the_env_the_raw_action(script):
-    """The README's row on MountainCarContinuous: with --no-clip-action its action cost -0.1 a^2 is charged on the
-    raw sample (the authors' gymnax env does so), with ClipAction on the clipped one; the force the car feels is
-    clipped either way. Pendulum clips its torque before its cost, so there the flag changes nothing."""
+    """README, "Differences from the authors' code", "action clipping" on Classic Control: with --no-clip-action
+    MountainCarContinuous charges its action cost -0.1 a^2 on the raw sample (as the authors' gymnax env does),
+    with ClipAction on the clipped one; the force the car feels is clipped either way. Pendulum clips its torque
+    before its cost, so there the flag changes nothing."""
     module = MODULES[script]
 
     def step(env_id, clip_action, action):
@@ -440,3 +441,10 @@ def test_no_clip_action_hands_the_env_the_raw_action(script):
         at_bound_obs, at_bound_reward = step("Pendulum-v1", True, 2.0)
         assert reward == at_bound_reward and (obs == at_bound_obs).all()
     assert module.Args().clip_action  # MuJoCo's default: the authors' torch scripts clip
+
+
+def test_classic_control_envs_have_gymnax_s_time_limits():
+    """README, "Differences from the authors' code", "environments" of Classic Control: Gymnasium's four envs end
+    their episodes where gymnax's do (its max_steps_in_episode)."""
+    limits = {"CartPole-v1": 500, "Acrobot-v1": 500, "Pendulum-v1": 200, "MountainCarContinuous-v0": 999}
+    assert {env_id: vsop.gym.spec(env_id).max_episode_steps for env_id in limits} == limits

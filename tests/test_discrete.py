@@ -170,3 +170,18 @@ def test_classic_preset_on_cartpole_logs_resumes_and_loads(tmp_path, capsys, scr
     assert policy(obs).tolist() == expected.tolist() and policy(obs[0]).shape == ()
     assert int(policy(obs[0])) == expected[0] and set(policy(obs).tolist()) <= {0, 1}
     assert two_visible_gpus == []
+
+
+@pytest.mark.parametrize("name", ["ppo_continuous", "ppo_discrete", "vsppo_continuous", "ppo_procgen"])
+def test_ppo_s_advantage_normalisation_divides_by_the_unbiased_std(name):
+    """README, "Differences from the authors' code", "advantage normalisation": torch's unbiased std (n - 1),
+    as the authors' torch scripts; their JAX scripts divide by the population std (n)."""
+    module = load_script(name)
+    ratios, adv = torch.tensor([1.1, 0.9, 1.0, 1.0], dtype=torch.float64), torch.tensor([1.0, 2.0, 3.0, 6.0])
+    zeros = torch.zeros(4, dtype=torch.float64)
+    args = make_args(module, norm_adv=True, clip_coef=0.2, ent_coef=0.0)
+    _, pg, *_ = module.ppo_loss(ratios.log(), zeros, zeros, zeros, zeros, adv.double(), zeros, args)
+    centred = adv.double() - 3.0
+    unbiased, population = (centred.square().sum() / 3).sqrt(), (centred.square().sum() / 4).sqrt()
+    assert pg.item() == pytest.approx(-(ratios * centred / unbiased).mean().item(), rel=1e-6)
+    assert pg.item() != pytest.approx(-(ratios * centred / population).mean().item(), rel=1e-3)
