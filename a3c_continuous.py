@@ -1023,6 +1023,8 @@ def validate_args(args: Args) -> None:
     register_minatar(args.env_id)
     env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
     if ":" not in args.env_id and env_id not in gym.registry:
+        if importlib.util.find_spec("minatar") and not any(key.startswith("MinAtar/") for key in gym.registry):
+            register_minatar("MinAtar/")  # offer its ids too (Breakout-v1: MinAtar/Breakout-v1)
         # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
         close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if trainable(c)][:3]
         hint = f"; did you mean {', '.join(close)}?" if close else ""
@@ -1101,6 +1103,7 @@ def register_minatar(env_id: str) -> None:
 
 def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
     """The observation and action spaces of env_id, read from an env made for it and closed."""
+    register_minatar(env_id)  # load_policy's run may be the first use of the id in this process
     quiet_library_notices()
     try:
         probe = gym.make(env_id)

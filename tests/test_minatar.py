@@ -8,6 +8,8 @@ Importing the minatar package takes seconds (it imports seaborn, pandas and scip
 import dataclasses
 import importlib.util
 import math
+import subprocess
+import sys
 
 import gymnasium as gym
 import pytest
@@ -112,3 +114,14 @@ def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tm
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert state["global_step"] == steps and state["args"]["env_id"] == "MinAtar/Breakout-v1"
     assert state["args"]["width"] == 512 and state["args"]["activation"] == "relu"
+
+    # load_policy in a fresh process, where nothing has registered the package's ids yet
+    code = f"import vsop_discrete; p = vsop_discrete.load_policy({str(run_dir)!r}); print(p([[0.0] * 400] * 3).shape)"
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert loaded.returncode == 0 and loaded.stdout.strip() == "(3,)", loaded.stderr[-2000:]
+
+
+@pytest.mark.parametrize("env_id", ["Breakout-v1", "minatar/Breakout-v1"])
+def test_a_minatar_game_without_its_namespace_is_offered_with_it(env_id):
+    with pytest.raises(vsop.UsageError, match=r"did you mean MinAtar/Breakout-v1[,?]"):
+        vsop.validate_args(make_args(vsop, env_id=env_id))
