@@ -30,7 +30,7 @@ def test_defaults_are_a3c_continuous_s_but_the_env_id():
     args = a3c.Args()
     assert (args.env_id, args.optimizer) == ("CartPole-v1", "rmsprop")
     ours = dataclasses.replace(args, env_id=twin.env_id, exp_name=twin.exp_name)
-    assert dataclasses.asdict(ours) == dataclasses.asdict(twin)
+    assert dataclasses.asdict(ours) == {k: v for k, v in dataclasses.asdict(twin).items() if k != "clip_action"}
 
 
 def test_loss_through_the_categorical_head_on_a_hand_made_batch():

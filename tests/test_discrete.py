@@ -42,7 +42,9 @@ def test_defaults_are_the_continuous_twins_but_the_env_id():
         twin = load_script(script.replace("_discrete", "_continuous")).Args()
         assert module.Args().env_id == "CartPole-v1"
         ours = dataclasses.replace(module.Args(), env_id=twin.env_id, exp_name=twin.exp_name)
-        assert dataclasses.asdict(ours) == dataclasses.asdict(twin)
+        # --clip-action only where there is an action box
+        assert not hasattr(ours, "clip_action") and twin.clip_action
+        assert dataclasses.asdict(ours) == {k: v for k, v in dataclasses.asdict(twin).items() if k != "clip_action"}
 
 
 @pytest.mark.parametrize("module", MODULES.values(), ids=SCRIPTS)

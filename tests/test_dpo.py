@@ -129,7 +129,7 @@ def test_defaults_are_ppo_s_but_the_value_clipping_and_the_drift():
     same = dataclasses.replace(ours, clip_vloss=True, exp_name=ppo.exp_name)
     assert {k: v for k, v in dataclasses.asdict(same).items() if k not in ("alpha", "beta")} == dataclasses.asdict(ppo)
     twin = dataclasses.replace(dpo_discrete.Args(), env_id=ours.env_id, exp_name=ours.exp_name)
-    assert dataclasses.asdict(twin) == dataclasses.asdict(ours)
+    assert dataclasses.asdict(twin) == {k: v for k, v in dataclasses.asdict(ours).items() if k != "clip_action"}
 
 
 @pytest.mark.parametrize("flags", [{"alpha": 0.0}, {"beta": -0.6}])
