@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The paper's headline comparison (Figure 9) at its own budget: VSOP against PPO on Gymnasium
-# MuJoCo, 3M steps, through benchmark/run.py: 2 scripts x 3 envs x 3 seeds = 18 runs by default.
+# The paper's MuJoCo comparison (Figure 9, and the abstract's aggregate claim) at its own budget: VSOP
+# against PPO on Gymnasium MuJoCo, 3M steps, through benchmark/run.py: 2 scripts x 6 envs x 3 seeds = 36
+# runs by default. Pusher is Pusher-v5: Gymnasium's Pusher-v4 runs only under mujoco < 3.
 # Each script's defaults are its Table 3 column (configs/mujoco/*.toml hold the same values, and
 # the tests keep the two equal), so the runs take no config and their exp names are the scripts'
 # stems: vsop_continuous, ppo_continuous. The runs go seed by seed and env by env, alternating the
@@ -11,7 +12,7 @@
 #   uv run bash benchmark/mujoco_3m.sh --workers 1       # one run at a time
 #   uv run bash benchmark/mujoco_3m.sh --dry-run         # look first
 #   SCRIPTS="a3c_continuous.py vsppo_continuous.py" uv run bash benchmark/mujoco_3m.sh   # the other baselines
-#   ENV_IDS="Hopper-v4 Walker2d-v4 HalfCheetah-v4 Ant-v4" uv run bash benchmark/mujoco_3m.sh
+#   ENV_IDS="Hopper-v4 Walker2d-v4 HalfCheetah-v4" uv run bash benchmark/mujoco_3m.sh   # the first three tasks
 # then export the finished runs (small CSVs, to keep) and report them:
 #   uv run python benchmark/export.py grids/mujoco_3m/runs --out benchmark/results/mujoco_3m/runs
 #   uv run python benchmark/report.py benchmark/results/mujoco_3m/runs --out benchmark/results/mujoco_3m \
@@ -29,7 +30,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
 SCRIPTS=${SCRIPTS:-"vsop_continuous.py ppo_continuous.py"}
-ENV_IDS=${ENV_IDS:-"Hopper-v4 Walker2d-v4 HalfCheetah-v4"}
+ENV_IDS=${ENV_IDS:-"Hopper-v4 Walker2d-v4 HalfCheetah-v4 Ant-v4 Humanoid-v4 Pusher-v5"}
 SEEDS=${SEEDS:-"1 2 3"}
 TOTAL_TIMESTEPS=${TOTAL_TIMESTEPS:-3000000}
 
