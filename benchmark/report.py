@@ -114,6 +114,7 @@ from benchmark.common import (
 )
 
 DEFAULT_REFERENCE = Path(__file__).resolve().parent / "reference_scores.csv"
+FEW_SEEDS = 5  # --compare warns below this many seeds per env
 METRIC_NAMES = ["Median", "IQM", "Mean", "Optimality Gap"]
 
 
@@ -937,6 +938,12 @@ def write_improvement(out: Path, a: str, b: str, shared: list[str], finals, args
     one = xa.shape[0] == 1 and xb.shape[0] == 1
     if one:
         warn(f"--compare: one seed each of {a} and {b}: P({a} > {b}) has no confidence interval")
+    elif min(xa.shape[0], xb.shape[0]) < FEW_SEEDS:
+        # a bootstrap over two seeds that one side wins everywhere gives [1, 1]: a sure-looking interval
+        warn(
+            f"--compare: P({a} > {b}) rests on {xa.shape[0]} and {xb.shape[0]} seeds per env; its interval only "
+            f"resamples those, so with fewer than {FEW_SEEDS} it says little"
+        )
     write_csv(
         out / "probability_of_improvement.csv",
         ["a", "b", "probability", "ci_low", "ci_high", "envs"],

@@ -75,6 +75,7 @@ def test_lambda_one_gives_n_step_returns():
     assert returns[:, 0] == pytest.approx(by_hand)
 
 
+@pytest.mark.slow
 def test_rmsprop_with_the_table_s_epsilon():
     args = make_args()
     assert args.optimizer == "rmsprop"
@@ -140,6 +141,7 @@ def test_worker_statistics_split_and_merge_a_checkpoint_s():
     assert a3c.worker_statistics({"obs_rms": ["sync"]}, 1, 1) == {"obs_rms": ["sync"]}
 
 
+@pytest.mark.slow
 def test_synchronous_logs_and_checkpoints_are_paced_in_steps(tmp_path, capsys):
     """5-step iterations: scalars every --log-every steps (and at the end), not at each of the 200 iterations."""
     assert run_in_process(a3c, [*FAST, "--total-timesteps", "1000", "--log-every", "250"], tmp_path) == 0
@@ -165,6 +167,7 @@ def workers_line(stdout: str) -> list[int]:
     return counts
 
 
+@pytest.mark.slow
 def test_asynchronous_workers_share_one_model_stop_on_sigterm_and_resume(tmp_path):
     # README, "Differences from the authors' code", a3c_continuous.py --num-workers N: Hogwild on the shared model
     """Two workers, stopped by SIGTERM after their first checkpoint, then resumed to the end of a new budget."""

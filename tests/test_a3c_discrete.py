@@ -54,6 +54,7 @@ def test_a_box_action_env_is_refused_naming_the_continuous_script():
         a3c.make_envs(make_args(env_id="Pendulum-v1"), 1)
 
 
+@pytest.mark.slow
 def test_classic_preset_on_cartpole_trains_with_adam_and_saves_a_policy(tmp_path, capsys):
     """configs/classic/a3c.toml on CartPole-v1, synchronously: the usual tags, Adam's state in the checkpoint, and
     the saved policy on one observation and on a batch."""

@@ -126,6 +126,7 @@ def test_export_again_is_idempotent_and_never_overwrites_silently(grid: Path, tm
     assert target.read_bytes() == first[target.name]
 
 
+@pytest.mark.slow
 def test_report_gives_the_same_from_the_export_as_from_the_run_folders(grid: Path, tmp_path: Path):
     out = tmp_path / "export"
     assert export.main([str(grid), "--out", str(out)]) == 0
@@ -161,6 +162,7 @@ def test_a_namespaced_env_id_reads_the_same_from_the_export_as_from_the_run_fold
     assert tables["runs"] == tables["export"] and "\nMinAtar/Breakout-v1,vsop,1," in tables["export"]
 
 
+@pytest.mark.slow
 def test_a_long_run_exports_small(tmp_path: Path):
     """A 3M-step MuJoCo run of some 5,000 episodes is a few tens of kilobytes."""
     runs = tmp_path / "runs"

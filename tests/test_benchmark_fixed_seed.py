@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from benchmark import fixed_seed
 
 
@@ -18,6 +20,7 @@ def test_first_difference_names_the_tag_the_step_and_both_values():
     )
 
 
+@pytest.mark.slow
 def test_a_recorded_run_is_identical_to_itself_and_a_changed_value_fails(tmp_path, capsys):
     folder = tmp_path / "before"
     assert fixed_seed.main(["--record", str(folder), "--scripts", "vsop_discrete.py"]) == 0

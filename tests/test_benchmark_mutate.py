@@ -49,6 +49,7 @@ def test_unknown_mutation_is_a_one_line_error(capsys):
     assert capsys.readouterr().err.strip().count("\n") == 0
 
 
+@pytest.mark.slow
 def test_torso_passes_prints_both_times_and_their_ratio():
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmark" / "torso_passes.py"), "--minibatch", "2", "--repeats", "1"],

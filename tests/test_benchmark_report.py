@@ -158,6 +158,7 @@ def normalised_matrix(exp: str) -> np.ndarray:
     return np.array([[(final(e, exp, s) - REFS[e][0]) / (REFS[e][1] - REFS[e][0]) for e in ENVS] for s in SEEDS])
 
 
+@pytest.mark.slow
 def test_final_score_table(report_out):
     rc, out, _, _, _ = report_out
     assert rc == 0
@@ -230,6 +231,7 @@ def test_learning_curves(report_out):
         assert png.stat().st_size > 1000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_curve_ci_size(fixture_runs: Path, report_out, tmp_path: Path):
     """--curve-ci 0.68 (the paper's appendix figures): rliable's 68% interval, inside the default 95% one."""
     out = tmp_path / "out68"
@@ -272,7 +274,8 @@ def test_aggregate_matches_direct_computation(report_out):
 
 
 def test_probability_of_improvement(report_out):
-    _, out, _, _, _ = report_out
+    _, out, err, _, _ = report_out
+    assert "--compare: P(alpha > beta) rests on 3 and 3 seeds per env; its interval only resamples" in err
     (row,) = read_csv(out / "probability_of_improvement.csv")
     # Direct: per env, the share of (alpha seed, beta seed) pairs that alpha wins (ties count half).
     per_env = []
@@ -452,6 +455,7 @@ def test_bad_input_exit_2(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_return_tag_reports_test_returns_apart_from_training_returns(tmp_path):
     """ProcGen runs log training episodes as charts/ and test-level episodes as test/: --return-tag picks one."""
     runs = tmp_path / "runs"
@@ -629,6 +633,7 @@ def test_rank_scores_warn_of_missing_seeds_and_mark_untested_pairs(tmp_path):
     assert rc == 2 and err.strip().count("\n") == 0 and "--rank-p must be between 0 and 1" in err
 
 
+@pytest.mark.slow
 def test_a_namespaced_env_id_is_reported_as_the_run_typed_it_and_env_ids_take_either_form(tmp_path):
     """The scripts write MinAtar/Breakout-v1's run folder as MinAtar_Breakout-v1__...; the tables name the env
     as the run's hyperparameters text records it, an id with "_" of its own stays as it is, a folder without the

@@ -505,6 +505,7 @@ def test_cpus_per_run():
     assert cpus(["--no-async-envs"], config=[("num_envs", 4), ("async_envs", True)]) == 1
 
 
+@pytest.mark.slow
 def test_ray_local(grid_dir: Path):
     (grid_dir / "steady.toml").write_text("sleep = 0.5\n")
     ray_grid = grid("fast.toml", "broken.toml", "steady.toml", seeds=("1",))
@@ -591,6 +592,7 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
         assert result.stdout.count("# exported, would skip: ") == exported
 
 
+@pytest.mark.slow
 def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Path):
     env = {**os.environ, "PYTHON": sys.executable, "SEEDS": "1 2 3"}
     cmd = ["bash", str(ROOT / "benchmark" / "classic.sh"), "--dry-run", "--cwd", str(tmp_path), "--", "--num-envs", "2"]
@@ -665,6 +667,7 @@ def test_classic_preset_combines_the_exit_codes_of_its_grids(tmp_path: Path, cod
     assert len(lines) == calls and all(line.startswith("benchmark/run.py --cwd grids/classic ") for line in lines)
 
 
+@pytest.mark.slow
 def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     """vsop_continuous.py itself: a grid stopped halfway and started again ends with every run at its full budget."""
     from benchmark import common, report

@@ -174,6 +174,7 @@ FAMILY_STANDIN = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sps_vs_sb3_times_the_family_against_sb3(tmp_path: Path, monkeypatch, capsys):
     for name in ("vsop_continuous.py", "ppo_continuous.py", "sb3_ppo.py"):
         (tmp_path / name).write_text(FAMILY_STANDIN)
@@ -238,6 +239,7 @@ def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, mo
     assert capsys.readouterr().err == "error: script not found: missing.py\n"
 
 
+@pytest.mark.slow
 def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     from benchmark import phases
 

@@ -325,6 +325,7 @@ def test_bad_input_is_one_line_and_exit_2(standin: Path, tmp_path: Path, capsys)
 # ----------------------------------------------------------------------------- studies
 
 
+@pytest.mark.slow
 def test_two_workers_share_one_study(standin: Path, tmp_path: Path):
     cmd = [sys.executable, str(TUNE), *tune_cmd(standin, tmp_path, "shared", "--trials", "4")]
     cmd += ["--", *FAST, "--total-timesteps", "300", "--sleep", "0.4"]
@@ -435,6 +436,7 @@ def test_infeasible_trial_is_skipped(standin: Path, tmp_path: Path, capsys):
     assert "skipped: num_envs * num_steps" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_show_plots_and_test_seeds(standin: Path, tmp_path: Path, capsys):
     extra = ["--", *FAST, "--total-timesteps", "300"]
     assert tune.main(tune_cmd(standin, tmp_path, "show", "--trials", "3", *extra)) == 0
@@ -460,6 +462,7 @@ def test_show_plots_and_test_seeds(standin: Path, tmp_path: Path, capsys):
     assert trial in report and "Toy-v0" in report
 
 
+@pytest.mark.slow
 def test_real_study_and_its_config_reproduces_the_trial(tmp_path: Path, capsys):
     """Two trials of vsop_continuous.py on Pendulum-v1 (1,024 steps each), then its best config through --config."""
     from tests.harness import load_script

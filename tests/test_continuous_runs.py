@@ -61,6 +61,7 @@ def assert_clean_exit(result, code):
     [(script, "Hopper-v4", 1, ["--compile"]) for script in SCRIPTS]
     + [("vsop_continuous", "Hopper-v5", 2, ["--num-envs", "2", "--async-envs"])],
 )
+@pytest.mark.slow
 def test_two_iterations_write_every_tag(tmp_path, script, env_id, num_envs, extra):
     steps = 512 * num_envs
     result = run_script(script, "--env-id", env_id, "--total-timesteps", str(steps), *SHORT, *extra, cwd=tmp_path)
@@ -200,6 +201,7 @@ def test_own_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypa
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+@pytest.mark.slow
 def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
     result = run_script(
         "vsop_continuous",
@@ -217,6 +219,7 @@ def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.slow
 def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, script):
     result = run_script(
         script, "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024", *SHORT, cwd=tmp_path
@@ -233,6 +236,7 @@ def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, scr
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, script):
     module = load_script(script)
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
@@ -288,6 +292,7 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, scri
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.slow
 def test_same_seed_same_returns_and_parameters(tmp_path, script):
     flags = ["--env-id", "Hopper-v4", "--total-timesteps", "768", "--save-model", *SHORT]
     for name in ("a", "b", "c"):
@@ -304,6 +309,7 @@ def test_same_seed_same_returns_and_parameters(tmp_path, script):
     assert scalars(run_dirs(tmp_path / "c")[0])["charts/episodic_return"] != returns_a
 
 
+@pytest.mark.slow
 def test_save_model_evaluate_and_extend(tmp_path):
     flags = ["--env-id", "InvertedPendulum-v4", "--learning-rate", "6e-4", "--save-model", "--eval-episodes", "2"]
     result = run_script("vsop_continuous", *flags, "--total-timesteps", "512", *SHORT, cwd=tmp_path)
@@ -333,6 +339,7 @@ def test_save_model_evaluate_and_extend(tmp_path):
     assert [step for step, _ in logged["eval/episodic_return"]] == [512] * 4 + [1024] * 2
 
 
+@pytest.mark.slow
 def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
     result = run_script(
         "vsop_continuous",
@@ -360,6 +367,7 @@ def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
     assert result.stderr.count("renders in software") == 1
 
 
+@pytest.mark.slow
 def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "glfw")  # no display here: glfw cannot make a context
     result = run_script(
@@ -372,6 +380,7 @@ def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
     ) in result.stderr
 
 
+@pytest.mark.slow
 def test_progress_bar_or_plain_lines(tmp_path):
     flags = ["--env-id", "InvertedPendulum-v4", "--total-timesteps", "512", *SHORT[:-1]]
     plain = run_script("vsop_continuous", *flags, "--no-progress", cwd=tmp_path)

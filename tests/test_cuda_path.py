@@ -130,6 +130,7 @@ def vsop_minibatch(args):
     return agent, obs, actions, advantages, returns
 
 
+@pytest.mark.slow
 def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompiled(monkeypatch, capsys):
     """As on a CUDA machine without Triton's C compiler or Python.h: the up-front check passes, and inductor
     fails to build the first compiled call (here: the C++ compiler it is given does not work)."""

@@ -8,9 +8,12 @@ never share a test worker with them.
 import subprocess
 import sys
 
+import pytest
+
 from tests.harness import ROOT
 
 
+@pytest.mark.slow
 def test_envpool_family_in_a_process_of_its_own():
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:xdist", "-p", "no:cacheprovider", "tests/envpool_cases.py"]
     result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)

@@ -78,6 +78,7 @@ def test_a_minatar_id_without_the_package_is_a_one_line_error(monkeypatch):
     assert str(error.value) == message
 
 
+@pytest.mark.slow
 def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tmp_path, capsys):
     """README, Differences: "MinAtar envs". The minatar package's MinAtar/{game}-v1 with gymnax's settings: the
     minimal action set, no sticky actions, episodes cut at 1000 steps (Freeway ends its own at 2500). Then

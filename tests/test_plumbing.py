@@ -54,6 +54,7 @@ def test_a_second_signal_says_whether_a_checkpoint_is_kept(tmp_path, script):
             signal.signal(sig, handler)
 
 
+@pytest.mark.slow
 def test_ctrl_c_twice_in_the_first_iteration_says_nothing_was_kept(tmp_path):
     """As a user does it: Ctrl-C, then Ctrl-C again a second later, before the first checkpoint."""
     flags = ["--env-id", "Hopper-v4", "--num-steps", "200000", "--total-timesteps", "400000", "--num-minibatches", "4"]

@@ -329,6 +329,7 @@ SMOKE += ["--update-epochs", "1", "--env-id", "bossfight", "--seed", "3", "--val
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
+@pytest.mark.slow
 def test_two_iterations_write_every_tag(tmp_path, name):
     result = run_script(name, *SMOKE, "--no-compile", cwd=tmp_path)
     assert result.returncode == 0, result.stderr

@@ -190,6 +190,7 @@ def check_command(where: str, argv: list[str], pip_block: bool, folder: Path) ->
 
 
 @pytest.mark.parametrize("readme", READMES, ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.slow
 def test_every_command_of_the_readme_parses(tmp_path, readme):
     commands = commands_of(readme, tmp_path)
     checked = [argv for _, argv, _ in commands if argv[0] == "uv" and after_uv_run(argv)[0] in ("python", "bash")]
