@@ -884,12 +884,11 @@ class EnvPoolVector:
         return x.float()
 
     def step(
-        self, actions: np.ndarray, env_ids: np.ndarray | None = None
+        self, actions: np.ndarray, env_ids: np.ndarray
     ) -> tuple[torch.Tensor, torch.Tensor, list[tuple[float, int]]]:
-        """Step the envs env_ids (default: every env) with their rows of actions, the others wait; returns every
-        env's (scaled) reward and end of episode (0 for an env that waited or reset) and the finished episodes'
-        raw (return, length). The observations are in .obs."""
-        env_ids = np.arange(self.num_envs) if env_ids is None else env_ids
+        """Step the envs env_ids with their rows of actions, the others wait; returns every env's (scaled) reward
+        and end of episode (0 for an env that waited or reset) and the finished episodes' raw (return, length).
+        The observations are in .obs."""
         obs, reward, terminated, truncated, info = self.env.step(
             np.clip(actions[env_ids], self.low, self.high), env_ids
         )

@@ -302,7 +302,7 @@ def test_observations_and_rewards_are_normalised_over_all_envs_as_purejaxrl():
     envs.reset()
     returns, discounted, resetting = [], np.zeros(3), np.zeros(3, dtype=bool)
     for _ in range(7):
-        reward, done, _ = envs.step(np.zeros((3, 2)))
+        reward, done, _ = envs.step(np.zeros((3, 2)), np.arange(3))
         raw, valid, ended = np.where(resetting, 0.0, 1.0 + np.arange(3)), ~resetting, done.numpy()
         # NormalizeVecReward's G <- G * gamma * (1 - done) + r, over the envs that made a transition
         discounted = np.where(valid, discounted * gamma * (1 - ended) + raw, discounted)
