@@ -14,6 +14,7 @@ Usage:
 """
 
 import collections
+import contextlib
 import copy
 import dataclasses
 import datetime
@@ -403,56 +404,6 @@ def minibatch_loss(
     return ppo_loss(logprob, old_logprobs, entropy, value, old_values, advantages, returns, args)
 
 
-def compile_loss(args: Args, device: torch.device):
-    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
-    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
-    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
-    if not args.compile:
-        return minibatch_loss
-    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
-    if device.type == "cpu" and shutil.which(compiler) is None:
-        print(
-            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
-            "(install it, or pass --no-compile)",
-            file=sys.stderr,
-        )
-        return minibatch_loss
-    import torch._inductor.config
-
-    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
-    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
-    torch._inductor.config.fallback_random = True
-    compiled = torch.compile(minibatch_loss, dynamic=False)
-
-    def loss_fn(*inputs):
-        nonlocal compiled
-        try:
-            return compiled(*inputs)
-        except torch._dynamo.exc.BackendCompilerFailed as e:
-            print(
-                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
-                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
-                file=sys.stderr,
-            )
-            compiled = minibatch_loss
-            return minibatch_loss(*inputs)
-
-    return loss_fn
-
-
-def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
-    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-
-    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
-    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
-    whose parameters it found finite.
-    """
-    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
-    if not finite.all():
-        first = int((~finite.all(0)).nonzero()[0])
-        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
-
-
 def update(
     agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
 ) -> dict[str, torch.Tensor]:
@@ -513,142 +464,30 @@ def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
 def main(args: Args) -> int:
     """Train; returns the exit code: 0 when the run has finished, EXIT_STOPPED when a signal stopped it early
     (its checkpoint resumes it)."""
-    validate_args(args)
-    if args.resume is not None:
-        checkpoint_path, checkpoint = load_checkpoint(args.resume)
-        run_dir = checkpoint_path.parent
-    else:
-        checkpoint, run_dir = None, Path("runs", new_run_name(args))
-    run_name = run_dir.name
-    batch_size = args.num_envs * args.num_steps
-    num_iterations = args.total_timesteps // batch_size
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-    device = select_device(args)
-    start_iteration = checkpoint["iteration"] + 1 if checkpoint is not None else 1
+    run = Run(args)  # checks the arguments, reads --resume's checkpoint, seeds every RNG, picks the device
     # a resumed run's envs start from a fresh reset, under seeds of their own
-    envs = make_envs(args, args.num_levels, args.seed + start_iteration - 1, scale_rewards=args.norm_reward)
-    test_envs = make_envs(args, 0, args.seed + 10_000 + start_iteration - 1) if args.test_envs else None
-    agent = Agent(envs.num_actions, args).to(device)
+    envs = make_envs(args, args.num_levels, args.seed + run.iteration, scale_rewards=args.norm_reward)
+    test_envs = make_envs(args, 0, args.seed + 10_000 + run.iteration) if args.test_envs else None
+    agent = Agent(envs.num_actions, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    loss_fn = compile_loss(args, device)
-    global_step = 0
-    if checkpoint is not None:
-        if "optimizer" not in checkpoint:
-            close_envs(envs, test_envs)
-            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
-        try:
-            restore_checkpoint(checkpoint, agent, optimizer, envs)
-        except (RuntimeError, ValueError, KeyError):
-            close_envs(envs, test_envs)
-            raise UsageError(
-                f"--resume {args.resume}: the saved network does not match these arguments "
-                f"({network_mismatch(args, checkpoint['args'])})"
-            ) from None
-        global_step = checkpoint["global_step"]
-        if start_iteration > num_iterations:
-            close_envs(envs, test_envs)
-            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
-            return 0
-    print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
-    lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
-
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=dataclasses.asdict(args),
-            name=run_name,
-            id=run_name,
-            resume="allow",
-            save_code=True,
-        )
-    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
-    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-        )
-    checkpoint_path = run_dir / "checkpoint.pt"
-    stop = StopRequest(checkpoint_path)
-    progress = Progress(args, num_iterations, global_step)
-
-    def on_episode(kind: str, step: int, episodic_return: float, length: int) -> None:
-        """kind: "charts" for a training episode, "test" for one of the test envs."""
-        episode_step = global_step + min(step + 1, args.num_steps) * args.num_envs
-        writer.add_scalar(f"{kind}/episodic_return", episodic_return, episode_step)
-        writer.add_scalar(f"{kind}/episodic_length", length, episode_step)
-        if kind == "charts":
-            progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-            progress.episode(episodic_return)
+    loss_fn = compile_loss(args, run.device)
+    if not run.resume(agent, optimizer, envs, test_envs):  # the run had already finished
+        return 0
+    run.start(compiled=loss_fn is not minibatch_loss)  # the summary line, logs, signal handlers, progress
 
     envs.reset()
     if test_envs is not None:
         test_envs.reset()
-    try:
-        for iteration in range(start_iteration, num_iterations + 1):
-            # the last finite state, restored if this iteration diverges
-            last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step))
+    with run.guard():  # on divergence, saves the last finite state; closes the envs and the logs
+        for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
-                optimizer.param_groups[0]["lr"] = lr_at(iteration)
-            batch = rollout_and_advantages(agent, envs, test_envs, args, device, on_episode)
-            global_step += batch_size
+                optimizer.param_groups[0]["lr"] = run.lr_at(iteration)
+            batch = rollout_and_advantages(agent, envs, test_envs, args, run.device, run.on_episode)
+            run.global_step += run.batch_size
             stats = update(agent, optimizer, batch, args, iteration, loss_fn)
-            if not all(torch.isfinite(p).all() for p in agent.parameters()):
-                raise Diverged(f"non-finite parameters at iteration {iteration}")
-
-            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-            for name, value in stats.items():
-                writer.add_scalar(f"losses/{name}", value.item(), global_step)
-            writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
-            for name, values in advantage_histograms(batch).items():
-                writer.add_histogram(f"histograms/{name}", values, global_step)
-            sps = progress.iteration(iteration, global_step)
-            if sps is not None:
-                writer.add_scalar("charts/SPS", sps, global_step)
-
-            stopping = stop.requested and iteration < num_iterations
-            if stopping or (
-                args.checkpoint_every and (iteration % args.checkpoint_every == 0 or iteration == num_iterations)
-            ):
-                save_checkpoint(checkpoint_path, agent, optimizer, envs, args, global_step, iteration)
-            if stopping:
-                progress.print(
-                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
-                    f"continue with --resume {run_dir}"
-                )
+            if run.end_iteration(iteration, stats, batch):  # logs and checkpoints; True on a stop signal
                 return EXIT_STOPPED
-        env_stats = env_statistics(envs, args)
-    except Diverged as e:
-        agent.load_state_dict(last_finite[0])
-        optimizer.load_state_dict(last_finite[1])
-        save_checkpoint(checkpoint_path, agent, optimizer, envs, args, last_finite[2], iteration - 1)
-        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
-    finally:
-        progress.close()
-        writer.close()
-        close_envs(envs, test_envs)
-
-    if args.save_model:
-        torch.save(
-            {
-                "script": SCRIPT,
-                "args": dataclasses.asdict(args),
-                "agent": agent.state_dict(),
-                "env_statistics": env_stats,
-                "global_step": global_step,
-            },
-            run_dir / "model.pt",
-        )
-        print(f"model saved to {run_dir / 'model.pt'}")
+    run.finish()  # model.pt with --save-model
     return 0
 
 
@@ -765,7 +604,7 @@ GAMES = (
 
 
 def validate_args(args: Args) -> None:
-    """Reject settings that cannot train, before anything is built."""
+    """Reject settings that cannot train, before anything is built; the env id first."""
     if args.env_id not in GAMES:
         raise UsageError(f"unknown game {args.env_id!r}; --env-id is one of {', '.join(GAMES)}")
     for name in (
@@ -1172,6 +1011,9 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
     )
     if checkpoint is not None:
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
+        if checkpoint["args"]["total_timesteps"] != args.total_timesteps:
+            saved = checkpoint["args"]["total_timesteps"]
+            print(f"note: --total-timesteps {args.total_timesteps:,} replaces the run's {saved:,}")
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
@@ -1190,6 +1032,230 @@ def explained_variance(batch: Batch) -> float:
     """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
     var_returns = np.var(batch.returns)
     return np.nan if var_returns == 0 else float(1 - np.var(batch.returns - batch.values) / var_returns)
+
+
+# ---------------------------------------------------------------- the run
+
+
+class Run:
+    """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
+    it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
+
+    def __init__(self, args: Args):
+        validate_args(args)
+        self.args, self.checkpoint = args, None
+        if args.resume is not None:
+            checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
+            self.dir = checkpoint_path.parent
+        else:
+            self.dir = Path("runs", new_run_name(args))
+        self.checkpoint_path = self.dir / "checkpoint.pt"
+        self.batch_size = args.num_envs * args.num_steps
+        self.num_iterations = args.total_timesteps // self.batch_size
+        # at the end of the last iteration done (a model.pt has no iteration: resume refuses it)
+        self.global_step = self.checkpoint["global_step"] if self.checkpoint else 0
+        self.iteration = self.checkpoint.get("iteration", 0) if self.checkpoint else 0
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        torch.set_num_threads(args.torch_threads)
+        self.device = select_device(args)
+
+    def resume(
+        self, agent: Agent, optimizer: torch.optim.Optimizer, envs: EnvPoolVector, test_envs: EnvPoolVector | None
+    ) -> bool:
+        """Take over what the run trains, restored from --resume's checkpoint; False if there is nothing to
+        train: the run had already finished."""
+        self.agent, self.optimizer, self.envs, self.test_envs = agent, optimizer, envs, test_envs
+        if self.checkpoint is None:
+            return True
+        args, checkpoint = self.args, self.checkpoint
+        try:
+            if "optimizer" not in checkpoint:
+                raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
+            try:
+                restore_checkpoint(checkpoint, agent, optimizer, envs)
+            except (RuntimeError, ValueError, KeyError):
+                raise UsageError(
+                    f"--resume {args.resume}: the saved network does not match these arguments "
+                    f"({network_mismatch(args, checkpoint['args'])})"
+                ) from None
+        except UsageError:
+            close_envs(envs, test_envs)
+            raise
+        if self.iteration >= self.num_iterations:
+            close_envs(envs, test_envs)
+            print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
+            return False
+        return True
+
+    def start(self, compiled: bool) -> None:
+        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
+        args = self.args
+        print_summary(args, self.dir, self.device, compiled, self.checkpoint)
+        self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
+        if args.track:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=dataclasses.asdict(args),
+                name=self.dir.name,
+                id=self.dir.name,
+                resume="allow",
+                save_code=True,
+            )
+        # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+        self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
+        if self.checkpoint is None:
+            self.writer.add_text(
+                "hyperparameters",
+                "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+            )
+        self.stop = StopRequest(self.checkpoint_path)
+        self.progress = Progress(args, self.num_iterations, self.global_step)
+        # the last finite state, restored if an iteration diverges; taken again after every iteration
+        self.last_finite = self.state()
+
+    def state(self) -> tuple:
+        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), self.global_step, self.iteration))
+
+    def on_episode(self, kind: str, step: int, episodic_return: float, length: int) -> None:
+        """An episode that ended at the rollout's step `step` of the iteration under way; kind: "charts" for a
+        training episode, "test" for one of the test envs."""
+        episode_step = self.global_step + min(step + 1, self.args.num_steps) * self.args.num_envs
+        self.writer.add_scalar(f"{kind}/episodic_return", episodic_return, episode_step)
+        self.writer.add_scalar(f"{kind}/episodic_length", length, episode_step)
+        if kind == "charts":
+            self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+            self.progress.episode(episodic_return)
+
+    def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch) -> bool:
+        """Checks the parameters and logs every iteration, checkpoints every checkpoint_every iterations; True if
+        a signal asked the run to stop (its checkpoint is then saved)."""
+        args, step, last = self.args, self.global_step, iteration == self.num_iterations
+        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
+            raise Diverged(f"non-finite parameters at iteration {iteration}")
+        self.iteration = iteration
+        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
+        for name, value in stats.items():
+            self.writer.add_scalar(f"losses/{name}", value.item(), step)
+        self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+        for name, values in advantage_histograms(batch).items():
+            self.writer.add_histogram(f"histograms/{name}", values, step)
+        sps = self.progress.iteration(iteration, step)
+        if sps is not None:
+            self.writer.add_scalar("charts/SPS", sps, step)
+        stopping = self.stop.requested and not last
+        if stopping or (args.checkpoint_every and (iteration % args.checkpoint_every == 0 or last)):
+            save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, self.envs, args, step, iteration)
+        if stopping:
+            self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            print(
+                f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
+                f"continue with --resume {self.dir}"
+            )
+        self.last_finite = self.state()
+        return stopping
+
+    @contextlib.contextmanager
+    def guard(self):
+        """Around the training loop: a Diverged saves the last finite state as the checkpoint; the progress,
+        the writer and the envs are closed however the loop ends."""
+        try:
+            yield
+            self.env_stats = env_statistics(self.envs, self.args)
+        except Diverged as e:
+            agent_state, optimizer_state, global_step, iteration = self.last_finite
+            self.agent.load_state_dict(agent_state)
+            self.optimizer.load_state_dict(optimizer_state)
+            save_checkpoint(
+                self.checkpoint_path, self.agent, self.optimizer, self.envs, self.args, global_step, iteration
+            )
+            raise Diverged(f"{e}; the last finite state is saved to {self.checkpoint_path}") from None
+        finally:
+            self.progress.close()
+            self.writer.close()
+            close_envs(self.envs, self.test_envs)
+
+    def print_end(self) -> None:
+        """The last line of a finished run: its steps, its mean return, and what it left where."""
+        returns = self.progress.returns
+        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
+        kept += ["model.pt"] * self.args.save_model
+        print(
+            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
+        )
+
+    def finish(self) -> None:
+        """The end of a finished run: model.pt with --save-model."""
+        if self.args.save_model:
+            torch.save(
+                {
+                    "script": SCRIPT,
+                    "args": dataclasses.asdict(self.args),
+                    "agent": self.agent.state_dict(),
+                    "env_statistics": self.env_stats,
+                    "global_step": self.global_step,
+                },
+                self.dir / "model.pt",
+            )
+            print(f"model saved to {self.dir / 'model.pt'}")
+        self.print_end()
+
+
+def compile_loss(args: Args, device: torch.device):
+    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
+    if not args.compile:
+        return minibatch_loss
+    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
+    if device.type == "cpu" and shutil.which(compiler) is None:
+        print(
+            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+            "(install it, or pass --no-compile)",
+            file=sys.stderr,
+        )
+        return minibatch_loss
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    torch._inductor.config.fallback_random = True
+    compiled = torch.compile(minibatch_loss, dynamic=False)
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        try:
+            return compiled(*inputs)
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            print(
+                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
+            compiled = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
+
+
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
 if __name__ == "__main__":

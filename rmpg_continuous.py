@@ -522,56 +522,6 @@ def minibatch_loss(
     return rmpg_loss(logprob.exp(), targets, entropy, args)
 
 
-def compile_loss(args: Args, device: torch.device):
-    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
-    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
-    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
-    if not args.compile:
-        return minibatch_loss
-    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
-    if device.type == "cpu" and shutil.which(compiler) is None:
-        print(
-            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
-            "(install it, or pass --no-compile)",
-            file=sys.stderr,
-        )
-        return minibatch_loss
-    import torch._inductor.config
-
-    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
-    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
-    torch._inductor.config.fallback_random = True
-    compiled = torch.compile(minibatch_loss, dynamic=False)
-
-    def loss_fn(*inputs):
-        nonlocal compiled
-        try:
-            return compiled(*inputs)
-        except torch._dynamo.exc.BackendCompilerFailed as e:
-            print(
-                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
-                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
-                file=sys.stderr,
-            )
-            compiled = minibatch_loss
-            return minibatch_loss(*inputs)
-
-    return loss_fn
-
-
-def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
-    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-
-    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
-    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
-    whose parameters it found finite.
-    """
-    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
-    if not finite.all():
-        first = int((~finite.all(0)).nonzero()[0])
-        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
-
-
 def update(
     agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
 ) -> dict[str, torch.Tensor]:
@@ -633,150 +583,28 @@ def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
 def main(args: Args) -> int:
     """Train, or with --eval-only evaluate; returns the exit code: 0 when the run has finished, EXIT_STOPPED
     when a signal stopped it early (its checkpoint resumes it)."""
-    validate_args(args)
-    if args.resume is not None:
-        checkpoint_path, checkpoint = load_checkpoint(args.resume)
-        run_dir = checkpoint_path.parent
-    else:
-        checkpoint, run_dir = None, Path("runs", new_run_name(args))
-    run_name = run_dir.name
-    batch_size = args.num_envs * args.num_steps
-    num_iterations = args.total_timesteps // batch_size
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.set_num_threads(args.torch_threads)
-    device = select_device(args)
-    video_dir = None
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
-        warn_if_software_rendering()
-        if not args.eval_only:
-            video_dir = new_video_dir(run_name, "train", checkpoint["global_step"] if checkpoint else 0)
-    envs = make_envs(args, args.num_envs, video_dir)
-    agent = Agent(
-        int(np.prod(envs.single_observation_space.shape)), int(np.prod(envs.single_action_space.shape)), args
-    ).to(device)
+    run = Run(args)  # checks the arguments, reads --resume's checkpoint, seeds every RNG, picks the device
+    envs = make_envs(args, args.num_envs, run.train_video_dir)
+    obs_dim, act_dim = gym.spaces.flatdim(envs.single_observation_space), gym.spaces.flatdim(envs.single_action_space)
+    agent = Agent(obs_dim, act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    loss_fn = compile_loss(args, device)
-    global_step, start_iteration = 0, 1
-    if checkpoint is not None:
-        if not args.eval_only and "optimizer" not in checkpoint:
-            envs.close()
-            raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only")
-        try:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-        except (RuntimeError, ValueError):
-            envs.close()
-            raise UsageError(
-                f"--resume {args.resume}: the saved network does not match these arguments "
-                f"({network_mismatch(args, checkpoint['args'])})"
-            ) from None
-        global_step = checkpoint["global_step"]
-        if args.eval_only:
-            envs.close()
-            policy = Policy(agent, args, checkpoint["env_statistics"], device)
-            run_evaluation(policy, args, run_name, run_dir, global_step)
-            return 0
-        start_iteration = checkpoint["iteration"] + 1
-        if start_iteration > num_iterations:
-            envs.close()
-            print(f"{run_dir} already finished at global_step={global_step}; nothing to do")
-            return 0
-    print_summary(args, run_dir, device, loss_fn is not minibatch_loss, checkpoint)
-    if video_dir is not None:
-        print(f"recording episodes of training env 0 to {video_dir}/")
-    lr_at = lr_schedule(args, num_iterations, checkpoint, optimizer)
+    loss_fn = compile_loss(args, run.device)
+    if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
+        return 0
+    run.start(compiled=loss_fn is not minibatch_loss)  # the summary line, logs, signal handlers, progress
 
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=dataclasses.asdict(args),
-            name=run_name,
-            id=run_name,
-            resume="allow",
-            save_code=True,
-        )
-    # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
-    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint is not None else None)
-    if checkpoint is None:
-        writer.add_text(
-            "hyperparameters",
-            "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-        )
-    checkpoint_path = run_dir / "checkpoint.pt"
-    stop = StopRequest(checkpoint_path)
-    progress = Progress(args, num_iterations, global_step)
-
-    def on_episode(step: int, episodic_return: float, length: int) -> None:
-        episode_step = global_step + (step + 1) * args.num_envs
-        progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-        writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
-        writer.add_scalar("charts/episodic_length", length, episode_step)
-        progress.episode(episodic_return)
-
-    next_obs, _ = envs.reset(seed=args.seed + start_iteration - 1)
-    # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
-    last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, start_iteration - 1))
-    try:
-        for iteration in range(start_iteration, num_iterations + 1):
+    next_obs, _ = envs.reset(seed=args.seed + run.iteration)
+    with run.guard():  # on divergence, saves the last finite state; closes the envs and the logs
+        for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
                 for group in optimizer.param_groups:
-                    group["lr"] = lr_at(iteration)
-            batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, device, on_episode)
-            global_step += batch_size
+                    group["lr"] = run.lr_at(iteration)
+            batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, run.device, run.on_episode)
+            run.global_step += run.batch_size
             stats = update(agent, optimizer, batch, args, iteration, loss_fn)
-
-            stopping = stop.requested and iteration < num_iterations
-            # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
-            # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
-            paced = stopping or iteration == num_iterations or reached(args.log_every, global_step, batch_size)
-            sps = progress.iteration(iteration, global_step, show=paced)
-            if paced:
-                if not all(torch.isfinite(p).all() for p in agent.parameters()):
-                    raise Diverged(f"non-finite parameters at iteration {iteration}")
-                last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, iteration))
-                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-                for name, value in stats.items():
-                    writer.add_scalar(f"losses/{name}", value.item(), global_step)
-                writer.add_scalar("losses/explained_variance", explained_variance(batch), global_step)
-                for name, values in advantage_histograms(batch).items():
-                    writer.add_histogram(f"histograms/{name}", values, global_step)
-                if sps is not None:
-                    writer.add_scalar("charts/SPS", sps, global_step)
-
-            if stopping or (
-                args.checkpoint_every
-                and (iteration == num_iterations or reached(args.checkpoint_every, global_step, batch_size))
-            ):
-                save_checkpoint(
-                    checkpoint_path, agent, optimizer, env_statistics(envs, args), args, global_step, iteration
-                )
-            if stopping:
-                progress.print(
-                    f"stopped at global_step={global_step}; checkpoint saved to {checkpoint_path}; "
-                    f"continue with --resume {run_dir}"
-                )
+            if run.end_iteration(iteration, stats, batch):  # logs and checkpoints; True on a stop signal
                 return EXIT_STOPPED
-        env_stats = env_statistics(envs, args)
-    except Diverged as e:
-        agent.load_state_dict(last_finite[0])
-        optimizer.load_state_dict(last_finite[1])
-        save_checkpoint(
-            checkpoint_path, agent, optimizer, env_statistics(envs, args), args, last_finite[2], last_finite[3]
-        )
-        raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
-    finally:
-        progress.close()
-        writer.close()
-        envs.close()
-    save_and_evaluate(agent, args, run_name, run_dir, env_stats, device, global_step)
+    run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
     return 0
 
 
@@ -887,7 +715,16 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def validate_args(args: Args) -> None:
-    """Reject settings that cannot train, before anything is built."""
+    """Reject settings that cannot train, before anything is built; the env id first."""
+    register_minatar(args.env_id)
+    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
+    if ":" not in args.env_id and env_id not in gym.registry:
+        if importlib.util.find_spec("minatar") and not any(key.startswith("MinAtar/") for key in gym.registry):
+            register_minatar("MinAtar/")  # offer its ids too (Breakout-v1: MinAtar/Breakout-v1)
+        # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
+        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if trainable(c)][:3]
+        hint = f"; did you mean {', '.join(close)}?" if close else ""
+        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
     for name in (
         "total_timesteps",
         "num_envs",
@@ -923,15 +760,6 @@ def validate_args(args: Args) -> None:
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
-    register_minatar(args.env_id)
-    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
-    if ":" not in args.env_id and env_id not in gym.registry:
-        if importlib.util.find_spec("minatar") and not any(key.startswith("MinAtar/") for key in gym.registry):
-            register_minatar("MinAtar/")  # offer its ids too (Breakout-v1: MinAtar/Breakout-v1)
-        # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
-        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if trainable(c)][:3]
-        hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
 
 
 # ---------------------------------------------------------------- environments
@@ -1316,7 +1144,7 @@ class Progress:
             self.bar.close()
 
 
-def reached(every: int, global_step: int, steps: int) -> bool:
+def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
     """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): logs and
     checkpoints are paced in steps, whatever the number of steps an iteration takes."""
     return every > 0 and global_step // every > (global_step - steps) // every
@@ -1339,6 +1167,9 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
     )
     if checkpoint is not None:
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
+        if checkpoint["args"]["total_timesteps"] != args.total_timesteps:
+            saved = checkpoint["args"]["total_timesteps"]
+            print(f"note: --total-timesteps {args.total_timesteps:,} replaces the run's {saved:,}")
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
@@ -1454,6 +1285,239 @@ def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, glo
         f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
         f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
     )
+
+
+# ---------------------------------------------------------------- the run
+
+
+class Run:
+    """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
+    it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
+
+    def __init__(self, args: Args):
+        validate_args(args)
+        self.args, self.checkpoint = args, None
+        if args.resume is not None:
+            checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
+            self.dir = checkpoint_path.parent
+        else:
+            self.dir = Path("runs", new_run_name(args))
+        self.checkpoint_path = self.dir / "checkpoint.pt"
+        self.batch_size = args.num_envs * args.num_steps
+        self.num_iterations = args.total_timesteps // self.batch_size
+        # at the end of the last iteration done (a model.pt has no iteration: it only evaluates)
+        self.global_step = self.checkpoint["global_step"] if self.checkpoint else 0
+        self.iteration = self.checkpoint.get("iteration", 0) if self.checkpoint else 0
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        torch.set_num_threads(args.torch_threads)
+        self.device = select_device(args)
+        self.train_video_dir = None  # where training env 0 records (gymnasium's capped-cubic schedule)
+        if args.capture_video:
+            os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
+            warn_if_software_rendering()
+            if not args.eval_only:
+                step = self.checkpoint["global_step"] if self.checkpoint else 0
+                self.train_video_dir = new_video_dir(self.dir.name, "train", step)
+
+    def resume(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv) -> bool:
+        """Take over what the run trains, restored from --resume's checkpoint; False if there is nothing to
+        train: --eval-only has evaluated the saved policy, or the run had already finished."""
+        self.agent, self.optimizer, self.envs = agent, optimizer, envs
+        if self.checkpoint is None:
+            return True
+        args, checkpoint = self.args, self.checkpoint
+        try:
+            if not args.eval_only and "optimizer" not in checkpoint:
+                raise UsageError(
+                    f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
+                )
+            try:
+                restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+            except (RuntimeError, ValueError):
+                raise UsageError(
+                    f"--resume {args.resume}: the saved network does not match these arguments "
+                    f"({network_mismatch(args, checkpoint['args'])})"
+                ) from None
+        except UsageError:
+            envs.close()
+            raise
+        if args.eval_only:
+            envs.close()
+            policy = Policy(agent, args, checkpoint["env_statistics"], self.device)
+            run_evaluation(policy, args, self.dir.name, self.dir, self.global_step)
+            return False
+        if self.iteration >= self.num_iterations:
+            envs.close()
+            print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
+            return False
+        return True
+
+    def start(self, compiled: bool) -> None:
+        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
+        args = self.args
+        print_summary(args, self.dir, self.device, compiled, self.checkpoint)
+        if self.train_video_dir is not None:
+            print(f"recording episodes of training env 0 to {self.train_video_dir}/")
+        self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
+        if args.track:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=dataclasses.asdict(args),
+                name=self.dir.name,
+                id=self.dir.name,
+                resume="allow",
+                save_code=True,
+            )
+        # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+        self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
+        if self.checkpoint is None:
+            self.writer.add_text(
+                "hyperparameters",
+                "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
+            )
+        self.stop = StopRequest(self.checkpoint_path)
+        self.progress = Progress(args, self.num_iterations, self.global_step)
+        # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
+        self.last_finite = self.state()
+
+    def state(self) -> tuple:
+        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), self.global_step, self.iteration))
+
+    def on_episode(self, step: int, episodic_return: float, length: int) -> None:
+        """An episode that ended at the rollout's step `step` of the iteration under way."""
+        episode_step = self.global_step + (step + 1) * self.args.num_envs
+        self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+        self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+        self.writer.add_scalar("charts/episodic_length", length, episode_step)
+        self.progress.episode(episodic_return)
+
+    def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch) -> bool:
+        """Logs and checks the parameters every log_every steps, checkpoints every checkpoint_every steps;
+        True if a signal asked the run to stop (its checkpoint is then saved)."""
+        args, step, last = self.args, self.global_step, iteration == self.num_iterations
+        self.iteration = iteration
+        stopping = self.stop.requested and not last
+        # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
+        # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
+        log_now = stopping or last or crossed_multiple(args.log_every, step, self.batch_size)
+        sps = self.progress.iteration(iteration, step, show=log_now)
+        if log_now:
+            if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
+                raise Diverged(f"non-finite parameters at iteration {iteration}")
+            self.last_finite = self.state()
+            self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
+            for name, value in stats.items():
+                self.writer.add_scalar(f"losses/{name}", value.item(), step)
+            self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+            for name, values in advantage_histograms(batch).items():
+                self.writer.add_histogram(f"histograms/{name}", values, step)
+            if sps is not None:
+                self.writer.add_scalar("charts/SPS", sps, step)
+        if stopping or (
+            args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
+        ):
+            self.save_checkpoint(step, iteration)
+        if stopping:
+            self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            print(
+                f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
+                f"continue with --resume {self.dir}"
+            )
+        return stopping
+
+    def save_checkpoint(self, global_step: int, iteration: int) -> None:
+        env_stats = env_statistics(self.envs, self.args)
+        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, self.args, global_step, iteration)
+
+    @contextlib.contextmanager
+    def guard(self):
+        """Around the training loop: a Diverged saves the last finite state as the checkpoint; the progress,
+        the writer and the envs are closed however the loop ends."""
+        try:
+            yield
+            self.env_stats = env_statistics(self.envs, self.args)
+        except Diverged as e:
+            agent_state, optimizer_state, global_step, iteration = self.last_finite
+            self.agent.load_state_dict(agent_state)
+            self.optimizer.load_state_dict(optimizer_state)
+            self.save_checkpoint(global_step, iteration)
+            raise Diverged(f"{e}; the last finite state is saved to {self.checkpoint_path}") from None
+        finally:
+            self.progress.close()
+            self.writer.close()
+            self.envs.close()
+
+    def print_end(self) -> None:
+        """The last line of a finished run: its steps, its mean return, and what it left where."""
+        returns = self.progress.returns
+        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
+        kept += ["model.pt"] * self.args.save_model
+        print(
+            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
+        )
+
+    def finish(self) -> None:
+        """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
+        save_and_evaluate(self.agent, self.args, self.dir.name, self.dir, self.env_stats, self.device, self.global_step)
+        self.print_end()
+
+
+def compile_loss(args: Args, device: torch.device):
+    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
+    if not args.compile:
+        return minibatch_loss
+    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
+    if device.type == "cpu" and shutil.which(compiler) is None:
+        print(
+            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
+            "(install it, or pass --no-compile)",
+            file=sys.stderr,
+        )
+        return minibatch_loss
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    torch._inductor.config.fallback_random = True
+    compiled = torch.compile(minibatch_loss, dynamic=False)
+
+    def loss_fn(*inputs):
+        nonlocal compiled
+        try:
+            return compiled(*inputs)
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            print(
+                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
+            compiled = minibatch_loss
+            return minibatch_loss(*inputs)
+
+    return loss_fn
+
+
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+
+    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
+    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
+    whose parameters it found finite.
+    """
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
 if __name__ == "__main__":

@@ -203,6 +203,10 @@ def test_asynchronous_workers_share_one_model_stop_on_sigterm_and_resume(tmp_pat
     assert f"resuming {folder} at global_step={stopped_at}" in resumed.stdout
     counts = workers_line(resumed.stdout)
     assert len(counts) == 2 and all(n > 0 for n in counts) and sum(counts) == 200  # both ran the 200 left
+    # the workers end their iterations out of order; the progress shows the furthest one, never going back
+    shown = [int(n) for n in re.findall(r"^iteration (\d+)/", resumed.stdout, re.M)]
+    assert shown and shown == sorted(shown) and shown[-1] == end // 5
+    assert resumed.stdout.splitlines()[-1].startswith(f"finished at global_step={end}, mean_return(last 20)=")
     logged = scalars(run_dir)
     steps = [step for step, _ in logged["charts/learning_rate"]]
     assert steps == sorted(set(steps)) and steps[-1] == end and all(s % 250 == 0 for s in steps[:-1])

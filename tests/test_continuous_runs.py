@@ -92,6 +92,8 @@ FAKE_BATCH = vsop.Batch(*[None] * 8, values=np.zeros(2), advantages=np.zeros(2))
 
 BAD_INPUTS = [
     (["--env-id", "Hopperr-v4"], "unknown environment id 'Hopperr-v4'; did you mean Hopper-v4"),
+    # the env id before the budget, which depends on it less than the user's eye does
+    (["--env-id", "Hopperr-v4", "--total-timesteps", "64"], "unknown environment id 'Hopperr-v4'"),
     (["--env-id", "CartPole-v1"], "CartPole-v1 has a Discrete action space"),
     (["--env-id", "tests.envs:DiscreteObservations-v0"], "has a Discrete observation space"),
     (["--num-minibatches", "3"], "num_envs * num_steps = 2048 is not divisible by --num-minibatches 3"),
@@ -310,7 +312,7 @@ def test_same_seed_same_returns_and_parameters(tmp_path, script):
 
 
 @pytest.mark.slow
-def test_save_model_evaluate_and_extend(tmp_path):
+def test_save_model_evaluate_and_extend(tmp_path, capsys):
     flags = ["--env-id", "InvertedPendulum-v4", "--learning-rate", "6e-4", "--save-model", "--eval-episodes", "2"]
     result = run_script("vsop_continuous", *flags, "--total-timesteps", "512", *SHORT, cwd=tmp_path)
     assert_clean_exit(result, 0)
@@ -318,6 +320,10 @@ def test_save_model_evaluate_and_extend(tmp_path):
     assert (run_dir / "model.pt").is_file()
     evals = scalars(run_dir)["eval/episodic_return"]
     assert len(evals) == 2 and "eval: mean episodic_return=" in result.stdout
+    # the last line says where the run's files went, after the evaluation
+    last_line = result.stdout.splitlines()[-1]
+    assert last_line.startswith("finished at global_step=512, mean_return(last 20)=")
+    assert last_line.endswith(f"; TensorBoard logs, checkpoint.pt, model.pt in runs/{run_dir.name}/")
     # deterministic policy, frozen statistics: evaluating the saved model again (in this process) gives the
     # same returns
     module = MODULES["vsop_continuous"]
@@ -330,7 +336,9 @@ def test_save_model_evaluate_and_extend(tmp_path):
 
     # the finished run extended to twice its budget
     extend = ["--resume", str(run_dir), "--total-timesteps", "1024", "--eval-episodes", "2", "--no-progress"]
+    capsys.readouterr()
     assert run_in_process(module, extend, tmp_path) == 0
+    assert "note: --total-timesteps 1,024 replaces the run's 512\n" in capsys.readouterr().out
     logged = scalars(run_dir)
     # 6e-4 and 3e-4 over 2 iterations; extended to 4, the line goes on from 3e-4 to 0: no jump back up
     assert [step for step, _ in logged["charts/learning_rate"]] == [256, 512, 768, 1024]

@@ -57,7 +57,6 @@ ACTION_SPACE_SPECIFIC = {
     "collect_rollout": "the log-probabilities of the sampled actions under the policy head",
     "rollout_and_advantages": "the actor whose dropout masks are drawn at once: actor_mean, or actor",
     "update": "actions as vectors, or as indices",
-    "main": "the network's output size: the action dimension, or the number of actions",
     "make_env": "ClipAction where there is an action box",
     "make_envs": "the action space the script refuses: all but a Box, or a Box (naming the other script)",
     "trainable": "the action space of the scripts: Box, or Discrete",
@@ -172,7 +171,7 @@ def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
     changed = tmp_path / "a3c_continuous.py"
     changed.write_text(
         a3c.read_text().replace(
-            "    stop = StopRequest(checkpoint_path)\n", "    stop = StopRequest(checkpoint_path)  # !\n", 1
+            "    loss_fn = compile_loss(args, run.device)\n", "    loss_fn = compile_loss(args, run.device)  # !\n", 1
         )
     )
     assert differences([template, changed]) == [
