@@ -110,44 +110,44 @@ class Args:
     eval_only: bool = False
     """only evaluate the policy of --resume, no training"""
 
-    # Algorithm (defaults: the paper's Table 3, A3C column, as a3c_continuous.py; the env id aside)
+    # Algorithm (defaults: the paper's Table 7, A3C column, Classic Control, as configs/classic/a3c.toml)
     env_id: str = "CartPole-v1"
     """the id of the environment"""
-    total_timesteps: int = 3_000_000
+    total_timesteps: int = 500_000
     """total timesteps of the experiment"""
-    learning_rate: float = 7e-4
+    learning_rate: float = 5.5e-4
     """the learning rate of the optimizer"""
-    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    optimizer: Literal["rmsprop", "adam"] = "adam"
     """the optimizer: RMSprop, as in A3C and the paper's MuJoCo runs, or Adam, as in its gymnax runs"""
-    adam_eps: float = 3e-6
+    adam_eps: float = 1e-5
     """the epsilon of the optimizer (RMSprop or Adam)"""
     num_workers: int = 1
     """worker processes: 1 trains synchronously (the paper's A3C), N > 1 asynchronously (Hogwild)"""
-    num_envs: int = 1
+    num_envs: int = 8
     """the number of parallel environments (of each worker)"""
     async_envs: bool = False
     """step the environments in subprocesses (AsyncVectorEnv)"""
-    num_steps: int = 5
+    num_steps: int = 4
     """the number of steps to run in each environment per rollout"""
     anneal_lr: bool = True
     """anneal the learning rate linearly to 0"""
     gamma: float = 0.99
     """the discount factor gamma"""
-    gae_lambda: float = 1.0
+    gae_lambda: float = 0.13
     """the lambda of generalised advantage estimation; 1 gives A3C's n-step returns"""
-    num_minibatches: int = 1
+    num_minibatches: int = 8
     """the number of minibatches per epoch"""
     update_epochs: int = 1
     """the number of epochs over each rollout"""
-    ent_coef: float = 0.0
+    ent_coef: float = 0.01
     """coefficient of the entropy bonus"""
-    vf_coef: float = 0.5
+    vf_coef: float = 1.0
     """coefficient of the value loss 0.5 * mean((V - R)^2)"""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = 3.8
     """the maximum norm for gradient clipping"""
-    norm_obs: bool = True
+    norm_obs: bool = False
     """normalise observations by running mean and variance (clipped to +-10)"""
-    norm_reward: bool = True
+    norm_reward: bool = False
     """scale rewards by the running std of the discounted return (clipped to +-10)"""
     bootstrap_truncated: bool = False
     """bootstrap truncated episodes with the critic's value of the final observation instead of treating them as ends"""

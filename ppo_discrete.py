@@ -101,30 +101,30 @@ class Args:
     eval_only: bool = False
     """only evaluate the policy of --resume, no training"""
 
-    # Algorithm (defaults: the paper's Table 3, PPO column, as ppo_continuous.py; the env id aside)
+    # Algorithm (defaults: the paper's Table 7, PPO column, Classic Control, as configs/classic/ppo.toml)
     env_id: str = "CartPole-v1"
     """the id of the environment"""
-    total_timesteps: int = 3_000_000
+    total_timesteps: int = 500_000
     """total timesteps of the experiment"""
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
     """the learning rate of the optimizer"""
     adam_eps: float = 1e-5
     """the epsilon of the optimizer"""
-    num_envs: int = 1
+    num_envs: int = 8
     """the number of parallel environments"""
     async_envs: bool = False
     """step the environments in subprocesses (AsyncVectorEnv)"""
-    num_steps: int = 2048
+    num_steps: int = 8
     """the number of steps to run in each environment per rollout"""
     anneal_lr: bool = True
     """anneal the learning rate linearly to 0"""
     gamma: float = 0.99
     """the discount factor gamma"""
-    gae_lambda: float = 0.95
+    gae_lambda: float = 0.54
     """the lambda of generalised advantage estimation"""
-    num_minibatches: int = 32
+    num_minibatches: int = 8
     """the number of minibatches per epoch"""
-    update_epochs: int = 10
+    update_epochs: int = 3
     """the number of epochs over each rollout"""
     norm_adv: bool = True
     """normalise the advantages of each minibatch to mean 0 and std 1"""
@@ -132,17 +132,17 @@ class Args:
     """the surrogate clipping coefficient epsilon"""
     clip_vloss: bool = True
     """clip the value loss like the surrogate, around the values of the rollout"""
-    ent_coef: float = 0.0
+    ent_coef: float = 0.01
     """coefficient of the entropy bonus"""
     vf_coef: float = 0.5
     """coefficient of the value loss 0.5 * mean((V - R)^2)"""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = 3.4
     """the maximum norm for gradient clipping"""
     target_kl: float | None = None
     """stop the epochs of an update early once the approximate KL divergence exceeds this"""
-    norm_obs: bool = True
+    norm_obs: bool = False
     """normalise observations by running mean and variance (clipped to +-10)"""
-    norm_reward: bool = True
+    norm_reward: bool = False
     """scale rewards by the running std of the discounted return (clipped to +-10)"""
     bootstrap_truncated: bool = False
     """bootstrap truncated episodes with the critic's value of the final observation instead of treating them as ends"""

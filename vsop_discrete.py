@@ -103,56 +103,56 @@ class Args:
     eval_only: bool = False
     """only evaluate the policy of --resume, no training"""
 
-    # Algorithm (defaults: the paper's Table 3, VSOP column, as vsop_continuous.py; the env id aside)
+    # Algorithm (defaults: the paper's Table 7, VSOP column, Classic Control, as configs/classic/vsop.toml)
     env_id: str = "CartPole-v1"
     """the id of the environment"""
-    total_timesteps: int = 3_000_000
+    total_timesteps: int = 500_000
     """total timesteps of the experiment"""
-    learning_rate: float = 2e-4
+    learning_rate: float = 8.5e-4
     """the learning rate of the optimizer"""
-    adam_eps: float = 1e-8
+    adam_eps: float = 1e-5
     """the epsilon of the optimizer"""
-    num_envs: int = 1
+    num_envs: int = 16
     """the number of parallel environments"""
     async_envs: bool = False
     """step the environments in subprocesses (AsyncVectorEnv)"""
-    num_steps: int = 2048
+    num_steps: int = 64
     """the number of steps to run in each environment per rollout"""
     anneal_lr: bool = True
     """anneal the learning rate linearly to 0"""
     gamma: float = 0.99
     """the discount factor gamma"""
-    gae_lambda: float = 0.61
+    gae_lambda: float = 0.58
     """the lambda of generalised advantage estimation"""
-    num_minibatches: int = 32
+    num_minibatches: int = 16
     """the number of minibatches per epoch"""
-    update_epochs: int = 9
+    update_epochs: int = 8
     """the number of epochs over each rollout"""
     relu_advantage: bool = True
     """weight the policy gradient by relu(A); --no-relu-advantage uses A (the paper's "no ReLU" ablation)"""
-    ent_coef: float = 0.0
+    ent_coef: float = 0.01
     """coefficient of the entropy bonus"""
-    vf_coef: float = 0.5
+    vf_coef: float = 1.0
     """coefficient of the value loss 0.5 * mean((V - R)^2)"""
-    max_grad_norm: float = 7.1
+    max_grad_norm: float = 1.9
     """the maximum norm for gradient clipping"""
-    norm_obs: bool = True
+    norm_obs: bool = False
     """normalise observations by running mean and variance (clipped to +-10)"""
-    norm_reward: bool = True
+    norm_reward: bool = False
     """scale rewards by the running std of the discounted return (clipped to +-10)"""
     bootstrap_truncated: bool = False
     """bootstrap truncated episodes with the critic's value of the final observation instead of treating them as ends"""
 
     # Network and approximate Bayesian inference
-    width: int = 256
+    width: int = 64
     """width of the hidden layers"""
-    activation: Literal["relu", "tanh"] = "relu"
+    activation: Literal["relu", "tanh"] = "tanh"
     """activation of the hidden layers"""
-    dropout_rate: float = 0.025
+    dropout_rate: float = 0.0
     """dropout rate after every hidden activation"""
-    spectral_norm: bool = True
+    spectral_norm: bool = False
     """spectrally normalise the hidden layers of actor and critic"""
-    num_weight_decay: float = 2048.0
+    num_weight_decay: float = math.inf
     """N in the weight decay (1 - p) / (2 N) of the dropout prior; inf gives Adam without decay"""
     thompson: bool = True
     """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""

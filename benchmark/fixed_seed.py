@@ -31,9 +31,10 @@ from benchmark.common import ArgumentParser, UsageError, child_env, exit_on_usag
 ROOT = Path(__file__).resolve().parent.parent
 COMMON = ["--seed", "3", "--no-compile", "--no-cuda", "--no-progress", "--torch-threads", "1"]
 # a few iterations of each family on a real env, small enough to take seconds
-FAMILY_FLAGS = {
-    "continuous": ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2"],
-    "discrete": ["--env-id", "CartPole-v1", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2"],
+SHORT_MLP = ["--num-envs", "1", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "2"]
+FAMILY_FLAGS = {  # one env where the defaults differ (the discrete scripts' Table 7 defaults take 4 to 16)
+    "continuous": ["--env-id", "Hopper-v4", *SHORT_MLP],
+    "discrete": ["--env-id", "CartPole-v1", *SHORT_MLP],
     "envpool": ["--env-id", "Hopper-v4", "--num-envs", "16", "--num-steps", "16", "--num-minibatches", "4"],
     "procgen": ["--env-id", "bossfight", "--num-envs", "4", "--num-steps", "32", "--num-minibatches", "2"],
 }

@@ -25,12 +25,10 @@ def make_args(**overrides):
     return dataclasses.replace(a3c.Args(progress=False, cuda=False), **overrides)
 
 
-def test_defaults_are_a3c_continuous_s_but_the_env_id():
-    twin = load_script("a3c_continuous").Args()
+def test_defaults_are_table_7_s_with_adam():
+    """CartPole-v1 with the classic preset: the authors' classic A3C takes Adam, where Table 3's takes RMSprop."""
     args = a3c.Args()
-    assert (args.env_id, args.optimizer) == ("CartPole-v1", "rmsprop")
-    ours = dataclasses.replace(args, env_id=twin.env_id, exp_name=twin.exp_name)
-    assert dataclasses.asdict(ours) == {k: v for k, v in dataclasses.asdict(twin).items() if k != "clip_action"}
+    assert (args.env_id, args.optimizer, args.num_envs, args.num_steps) == ("CartPole-v1", "adam", 8, 4)
 
 
 def test_loss_through_the_categorical_head_on_a_hand_made_batch():

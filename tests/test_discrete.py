@@ -37,14 +37,19 @@ def fixed_agent(module, logits: list[float], value: float, obs_dim: int = 3):
     return agent
 
 
-def test_defaults_are_the_continuous_twins_but_the_env_id():
-    for script, module in MODULES.items():
-        twin = load_script(script.replace("_discrete", "_continuous")).Args()
-        assert module.Args().env_id == "CartPole-v1"
-        ours = dataclasses.replace(module.Args(), env_id=twin.env_id, exp_name=twin.exp_name)
+def test_defaults_are_the_classic_preset_and_otherwise_the_continuous_twins():
+    """The defaults train CartPole-v1 as Table 7 does: the values of configs/classic/ (which also hold the
+    authors' settings Table 7 leaves out); every other field is the continuous twin's."""
+    for path in sorted(ROOT.glob("*_discrete.py")):
+        module, algorithm = load_script(path.stem), path.stem.removesuffix("_discrete")
+        preset = module.load_config(str(ROOT / "configs" / "classic" / f"{algorithm}.toml"))
+        args, twin = module.Args(), load_script(f"{algorithm}_continuous").Args()
+        assert args.env_id == "CartPole-v1" and args.total_timesteps == 500_000
+        assert {key: getattr(args, key) for key in preset} == preset
         # --clip-action only where there is an action box
-        assert not hasattr(ours, "clip_action") and twin.clip_action
-        assert dataclasses.asdict(ours) == {k: v for k, v in dataclasses.asdict(twin).items() if k != "clip_action"}
+        assert not hasattr(args, "clip_action") and twin.clip_action
+        rest = set(dataclasses.asdict(args)) - set(preset) - {"env_id", "exp_name"}
+        assert {k: getattr(args, k) for k in rest} == {k: getattr(twin, k) for k in rest}
 
 
 @pytest.mark.parametrize("module", MODULES.values(), ids=SCRIPTS)

@@ -111,7 +111,7 @@ def test_the_loss_through_the_categorical_head():
     agent = fixed_agent(dpo_discrete, [0.0, 0.0], 0.5)
     actions, old_logprobs = torch.tensor([0, 1]), torch.log(torch.tensor([0.4, 0.6]))
     adv, ret, old_values = torch.tensor([1.0, -2.0]), torch.tensor([1.0, 0.0]), torch.tensor([0.0, 0.4])
-    args = make_args(dpo_discrete, norm_adv=False, ent_coef=0.1, vf_coef=0.5)
+    args = make_args(dpo_discrete, norm_adv=False, clip_vloss=False, ent_coef=0.1, vf_coef=0.5)
     loss, pg, v, ent, *_ = dpo_discrete.minibatch_loss(
         agent, torch.randn(2, 3), actions, old_logprobs, adv, ret, old_values, args
     )
@@ -128,8 +128,6 @@ def test_defaults_are_ppo_s_but_the_value_clipping_and_the_drift():
     assert (ours.clip_vloss, ours.alpha, ours.beta) == (False, 2.0, 0.6)
     same = dataclasses.replace(ours, clip_vloss=True, exp_name=ppo.exp_name)
     assert {k: v for k, v in dataclasses.asdict(same).items() if k not in ("alpha", "beta")} == dataclasses.asdict(ppo)
-    twin = dataclasses.replace(dpo_discrete.Args(), env_id=ours.env_id, exp_name=ours.exp_name)
-    assert dataclasses.asdict(twin) == {k: v for k, v in dataclasses.asdict(ours).items() if k != "clip_action"}
 
 
 @pytest.mark.parametrize("flags", [{"alpha": 0.0}, {"beta": -0.6}])

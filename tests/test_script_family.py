@@ -52,7 +52,7 @@ SCRIPT_SPECIFIC = {
 }
 # names that differ between an algorithm's continuous and discrete scripts, and why
 ACTION_SPACE_SPECIFIC = {
-    "Args": "the default env id, and --clip-action where there is an action box",
+    "Args": "Table 3's defaults (MuJoCo), or Table 7's (Classic Control, CartPole-v1); --clip-action with a box",
     "Agent": "a diagonal Gaussian policy, or a categorical one over the actor's logits",
     "collect_rollout": "the log-probabilities of the sampled actions under the policy head",
     "rollout_and_advantages": "the actor whose dropout masks are drawn at once: actor_mean, or actor",

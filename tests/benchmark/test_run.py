@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 RUN = ROOT / "benchmark" / "run.py"
 
 # A stand-in training script honouring the scripts' contract, without torch so that it starts fast:
