@@ -12,7 +12,7 @@ Usage:
     python benchmark/mutate.py --only "ratio not clamped" "relu removed"
     python benchmark/mutate.py --list
 
-Slow and optional: CI does not run it (tests/test_benchmark_mutate.py tests how a mutation is applied).
+Slow and optional: CI does not run it (tests/benchmark/test_mutate.py tests how a mutation is applied).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import pytest
 from torch.utils.tensorboard import SummaryWriter
 
 from benchmark import common, export, report
-from tests.test_benchmark_report import run_report
+from tests.benchmark.test_report import run_report
 
 MACHINE = {"platform": "Linux-test", "cpu": "Test CPU", "cpus": 2, "gpu": None, "torch": "9.9"}
 
