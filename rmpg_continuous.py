@@ -588,7 +588,7 @@ def main(args: Args) -> int:
     obs_dim, act_dim = gym.spaces.flatdim(envs.single_observation_space), gym.spaces.flatdim(envs.single_action_space)
     agent = Agent(obs_dim, act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    loss_fn = compile_loss(args, run.device)
+    loss_fn = compile_loss(args, run.device, run.stop_requested)
     if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
         return 0
     run.start(compiled=loss_fn is not minibatch_loss)  # the summary line, logs, signal handlers, progress
@@ -1390,6 +1390,9 @@ class Run:
     def state(self) -> tuple:
         return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), self.global_step, self.iteration))
 
+    def stop_requested(self) -> bool:
+        return self.stop.requested
+
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way."""
         episode_step = self.global_step + (step + 1) * self.args.num_envs
@@ -1470,10 +1473,12 @@ class Run:
         self.print_end()
 
 
-def compile_loss(args: Args, device: torch.device):
+def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False):
     """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
     toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
-    headers, which show only when the first call compiles (inductor raises before the compiled code runs)."""
+    headers, which show only when the first call compiles (inductor raises before the compiled code runs).
+    stop_requested() says whether a stop signal has come: Ctrl-C reaches the compiler's processes as well (the
+    terminal signals the whole process group), and a compilation it ends is no missing toolchain."""
     if not args.compile:
         return minibatch_loss
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
@@ -1496,11 +1501,18 @@ def compile_loss(args: Args, device: torch.device):
         try:
             return compiled(*inputs)
         except torch._dynamo.exc.BackendCompilerFailed as e:
-            print(
-                f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
-                "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
-                file=sys.stderr,
-            )
+            if stop_requested():
+                print(
+                    "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled",
+                    file=sys.stderr,
+                )
+            else:
+                print(
+                    f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
+                    "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass "
+                    "--no-compile)",
+                    file=sys.stderr,
+                )
             compiled = minibatch_loss
             return minibatch_loss(*inputs)
 

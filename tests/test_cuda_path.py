@@ -160,6 +160,32 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
     torch._dynamo.reset()
 
 
+def test_a_compilation_that_the_stop_signal_ended_is_a_note_not_a_toolchain_warning(monkeypatch, capsys):
+    """Ctrl-C in the first, compiling iteration reaches the compiler's processes too (the terminal signals the
+    whole process group) and fails the compiled call: the run says so, not that a compiler is missing, and the
+    call runs uncompiled either way."""
+
+    def failing_call(*_):
+        error = torch._dynamo.exc.BackendCompilerFailed.__new__(torch._dynamo.exc.BackendCompilerFailed)
+        Exception.__init__(error, "CppCompileError: C++ compile error")
+        raise error
+
+    monkeypatch.setattr(torch, "compile", lambda fn, **kwargs: failing_call)
+    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
+    for stopping, expected in [
+        (True, "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"),
+        (False, "warning: torch.compile failed (CppCompileError: C++ compile error); running uncompiled"),
+    ]:
+        loss_fn = vsop.compile_loss(args, torch.device("cpu"), lambda stopping=stopping: stopping)
+        agent, *minibatch = vsop_minibatch(args)
+        first = loss_fn(agent, *minibatch, args)
+        (line,) = compile_warnings(capsys)
+        assert line.startswith(expected)
+        eager_agent, *eager_minibatch = vsop_minibatch(args)
+        eager = vsop.minibatch_loss(eager_agent, *eager_minibatch, args)
+        assert all(torch.equal(a, b) for a, b in zip(first, eager))
+
+
 def compile_warnings(capsys) -> list[str]:
     """The script's compile warnings on stderr since the last call; whatever else torch or an earlier test in
     this worker writes there (a deprecation notice, a logger's line) is not this test's business."""

@@ -171,7 +171,9 @@ def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
     changed = tmp_path / "a3c_continuous.py"
     changed.write_text(
         a3c.read_text().replace(
-            "    loss_fn = compile_loss(args, run.device)\n", "    loss_fn = compile_loss(args, run.device)  # !\n", 1
+            "    run.start(compiled=loss_fn is not minibatch_loss)",
+            "    run.start(compiled=loss_fn is not minibatch_loss)  # !",
+            1,
         )
     )
     assert differences([template, changed]) == [
