@@ -558,6 +558,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
                 "(a setting of each invocation); give it again to keep it",
                 file=sys.stderr,
             )
+    if "--cuda" in (sys.argv[1:] if argv is None else argv) and not torch.cuda.is_available():
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     return args
 
 
@@ -569,7 +571,7 @@ def validate_args(args: Args) -> None:
         if importlib.util.find_spec("minatar") and not any(key.startswith("MinAtar/") for key in gym.registry):
             register_minatar("MinAtar/")  # offer its ids too (Breakout-v1: MinAtar/Breakout-v1)
         # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
-        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if trainable(c)][:3]
+        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if fits_this_script(c)][:3]
         hint = f"; did you mean {', '.join(close)}?" if close else ""
         raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
     for name in (
@@ -707,7 +709,7 @@ def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
     return spaces
 
 
-def trainable(env_id: str) -> bool:
+def fits_this_script(env_id: str) -> bool:
     """Whether env_id can be made here and has the Discrete action space of these scripts."""
     try:
         return isinstance(env_spaces(env_id)[1], gym.spaces.Discrete)
@@ -889,11 +891,7 @@ def select_device(args: Args) -> torch.device:
     if not args.cuda:
         os.environ["CUDA_VISIBLE_DEVICES"] = ""
         return torch.device("cpu")
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if "--cuda" in sys.argv:
-        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
-    return torch.device("cpu")
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def new_run_name(args: Args) -> str:

@@ -570,6 +570,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
                 "(a setting of each invocation); give it again to keep it",
                 file=sys.stderr,
             )
+    if "--cuda" in (sys.argv[1:] if argv is None else argv) and not torch.cuda.is_available():
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     return args
 
 
@@ -906,11 +908,7 @@ def select_device(args: Args) -> torch.device:
     if not args.cuda:
         os.environ["CUDA_VISIBLE_DEVICES"] = ""
         return torch.device("cpu")
-    if torch.cuda.is_available():
-        return torch.device("cuda")
-    if "--cuda" in sys.argv:
-        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
-    return torch.device("cpu")
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def new_run_name(args: Args) -> str:

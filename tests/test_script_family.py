@@ -59,7 +59,7 @@ ACTION_SPACE_SPECIFIC = {
     "update": "actions as vectors, or as indices",
     "make_env": "ClipAction where there is an action box",
     "make_envs": "the action space the script refuses: all but a Box, or a Box (naming the other script)",
-    "trainable": "the action space of the scripts: Box, or Discrete",
+    "fits_this_script": "the action space of the scripts: Box, or Discrete",
     "Policy": "the Gaussian mean clipped to the action box, or the most probable action",
 }
 # (name, script) of SCRIPT_SPECIFIC whose version is the shared one with lines added, and nothing else changed
