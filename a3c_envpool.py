@@ -1089,7 +1089,8 @@ def evaluate(policy: Policy, args: Args) -> list[float]:
 def save_and_evaluate(
     agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
 ) -> None:
-    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
+    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
+    that says where everything went."""
     if args.save_model:
         torch.save(
             {
@@ -1284,8 +1285,11 @@ class Run:
             self.writer.close()
             self.envs.close()
 
-    def print_end(self) -> None:
-        """The last line of a finished run: its steps, its mean return, and what it left where."""
+    def finish(self) -> None:
+        """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
+        that says where everything went."""
+        save_and_evaluate(self.agent, self.args, self.dir.name, self.dir, self.env_stats, self.device, self.global_step)
+        # the last line: its steps, its mean return, and what it left where
         returns = self.progress.returns
         mean = f"{np.mean(returns):.1f}" if returns else "n/a"
         kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
@@ -1293,11 +1297,6 @@ class Run:
         print(
             f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
         )
-
-    def finish(self) -> None:
-        """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
-        save_and_evaluate(self.agent, self.args, self.dir.name, self.dir, self.env_stats, self.device, self.global_step)
-        self.print_end()
 
 
 def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False):

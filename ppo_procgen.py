@@ -1182,18 +1182,8 @@ class Run:
             self.writer.close()
             close_envs(self.envs, self.test_envs)
 
-    def print_end(self) -> None:
-        """The last line of a finished run: its steps, its mean return, and what it left where."""
-        returns = self.progress.returns
-        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
-        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
-        kept += ["model.pt"] * self.args.save_model
-        print(
-            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
-        )
-
     def finish(self) -> None:
-        """The end of a finished run: model.pt with --save-model."""
+        """The end of a finished run: model.pt with --save-model, and a line that says where everything went."""
         if self.args.save_model:
             torch.save(
                 {
@@ -1206,7 +1196,14 @@ class Run:
                 self.dir / "model.pt",
             )
             print(f"model saved to {self.dir / 'model.pt'}")
-        self.print_end()
+        # the last line: its steps, its mean return, and what it left where
+        returns = self.progress.returns
+        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
+        kept += ["model.pt"] * self.args.save_model
+        print(
+            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
+        )
 
 
 def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False):

@@ -29,6 +29,12 @@ RESUMABLE_EXIT = 75
 LOG_DIR_NAME = "benchmark_logs"
 # Flags the grid tools set themselves; a user passing them as extra arguments is a mistake.
 GRID_FLAGS = ("--env-id", "--seed", "--exp-name", "--config")
+# The training scripts at the repository root, one per algorithm and family, by file name.
+TRAINING_SCRIPTS = sorted(
+    p.name
+    for family in ("continuous", "discrete", "envpool", "procgen")
+    for p in Path(__file__).parent.parent.glob(f"*_{family}.py")
+)
 
 
 class UsageError(Exception):

@@ -26,7 +26,7 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmark.common import ArgumentParser, UsageError, child_env, exit_on_usage_error
+from benchmark.common import TRAINING_SCRIPTS, ArgumentParser, UsageError, child_env, exit_on_usage_error
 
 ROOT = Path(__file__).resolve().parent.parent
 COMMON = ["--seed", "3", "--no-compile", "--no-cuda", "--no-progress", "--torch-threads", "1"]
@@ -88,7 +88,7 @@ def first_difference(a: dict, b: dict) -> str | None:
 
 
 def scripts_of(names: list[str] | None) -> list[str]:
-    every = sorted(p.name for p in ROOT.glob("*_*.py") if family(p.name) in FAMILY_FLAGS)
+    every = TRAINING_SCRIPTS
     for name in names or []:
         if name not in every:
             raise UsageError(f"{name} is not a training script at the repository root")

@@ -62,11 +62,10 @@ import torch
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error, refuse_overwrite
+from benchmark.common import TRAINING_SCRIPTS, ArgumentParser, UsageError, exit_on_usage_error, refuse_overwrite
 
 ROOT = Path(__file__).resolve().parent.parent
-FAMILIES = ("continuous", "discrete", "procgen", "envpool")
-SCRIPTS = sorted(p.name for family in FAMILIES for p in ROOT.glob(f"*_{family}.py"))
+SCRIPTS = TRAINING_SCRIPTS
 CHECKS = ("update", "rollout", "compile", "cli", "sps")
 # relative differences allowed, by network and TF32 setting: (loss, gradients, parameters)
 TOLERANCES = {

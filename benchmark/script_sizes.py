@@ -18,11 +18,10 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmark.common import ArgumentParser, UsageError, exit_on_usage_error
+from benchmark.common import TRAINING_SCRIPTS, ArgumentParser, UsageError, exit_on_usage_error
 
 ROOT = Path(__file__).resolve().parent.parent
 BANNER = "# Plumbing:"
-FAMILIES = ("continuous", "discrete", "envpool", "procgen")
 
 
 def sizes(path: Path) -> dict[str, int]:
@@ -65,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             if not path.is_file():
                 raise UsageError(f"--scripts: no such file: {path}")
     else:
-        paths = sorted(p for family in FAMILIES for p in ROOT.glob(f"*_{family}.py"))
+        paths = [ROOT / name for name in TRAINING_SCRIPTS]
     print(table(paths))
     return 0
 
