@@ -94,6 +94,8 @@ class Args:
         default_factory=sys.stdout.isatty
     )
     """show a progress bar; plain log lines otherwise"""
+    print_episodes: bool = False
+    """print a line for every finished episode, as CleanRL does (the progress shows the mean return of the last 20)"""
 
     log_every: int = 256
     """log the losses, learning rate and SPS and show the progress every this many steps (and at the end)"""
@@ -466,7 +468,8 @@ def train_asynchronously(run: "Run") -> int:
                 continue
             if kind == "episode":
                 episode_step, episodic_return, length = message
-                progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+                if args.print_episodes:
+                    progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
                 writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
                 writer.add_scalar("charts/episodic_length", length, episode_step)
                 progress.episode(episodic_return)
@@ -769,7 +772,7 @@ def _type_name(hint) -> str:
 
 
 # settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "capture_video")
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes", "capture_video")
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -1499,7 +1502,8 @@ class Run:
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way."""
         episode_step = self.global_step + (step + 1) * self.args.num_envs
-        self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+        if self.args.print_episodes:
+            self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
         self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
         self.writer.add_scalar("charts/episodic_length", length, episode_step)
         self.progress.episode(episodic_return)

@@ -80,6 +80,8 @@ class Args:
         default_factory=sys.stdout.isatty
     )
     """show a progress bar; plain log lines otherwise"""
+    print_episodes: bool = False
+    """print a line for every finished episode, as CleanRL does (the progress shows the mean return of the last 20)"""
 
     log_every: int = 256
     """log the losses, learning rate and SPS and show the progress every this many steps (and at the end)"""
@@ -536,7 +538,7 @@ def _type_name(hint) -> str:
 
 
 # settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress")
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes")
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -1253,9 +1255,10 @@ class Run:
         return self.stop.requested
 
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
-        """An episode that ended at the rollout's step `step` of the iteration under way; logged, not printed:
-        thousands of envs end hundreds of episodes an iteration."""
+        """An episode that ended at the rollout's step `step` of the iteration under way."""
         episode_step = self.global_step + min(step + 1, self.args.num_steps) * self.args.num_envs
+        if self.args.print_episodes:
+            self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
         self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
         self.writer.add_scalar("charts/episodic_length", length, episode_step)
         self.progress.episode(episodic_return)

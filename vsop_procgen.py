@@ -79,6 +79,8 @@ class Args:
         default_factory=sys.stdout.isatty
     )
     """show a progress bar; plain log lines otherwise"""
+    print_episodes: bool = False
+    """print a line for every finished episode, as CleanRL does (the progress shows the mean return of the last 20)"""
 
     # Checkpoints
     checkpoint_every: int = 10
@@ -693,7 +695,7 @@ def _type_name(hint) -> str:
 
 
 # settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "progress")
+PER_INVOCATION = ("config", "resume", "progress", "print_episodes")
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -1264,7 +1266,8 @@ class Run:
         self.writer.add_scalar(f"{kind}/episodic_return", episodic_return, episode_step)
         self.writer.add_scalar(f"{kind}/episodic_length", length, episode_step)
         if kind == "charts":
-            self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+            if self.args.print_episodes:
+                self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
             self.progress.episode(episodic_return)
 
     def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch) -> bool:

@@ -249,15 +249,18 @@ def format_duration(seconds: float) -> str:
 
 
 def format_status(status: dict) -> str:
-    """`step 12,345/100,000, 812 SPS, last return 12.3 (mean of 20: 10.1)`, or what of it the log had."""
+    """`step 12,345/100,000, 812 SPS, return mean of 20: 10.1` (with `last return 12.3 (mean of 20: 10.1)` where
+    the log has a line per episode), or what of it the log had."""
     if "step" not in status:
         return "starting (no step in its log yet)"
     parts = [f"step {status['step']:,}" + (f"/{status['total']:,}" if "total" in status else "")]
     if "sps" in status:
         parts.append(f"{status['sps']:,} SPS")
-    if "last_return" in status:
-        mean = f" (mean of 20: {status['mean_return']:.1f})" if "mean_return" in status else ""
-        parts.append(f"last return {status['last_return']:.1f}{mean}")
+    mean = f"mean of 20: {status['mean_return']:.1f}" if "mean_return" in status else ""
+    if "last_return" in status:  # a log with a line per episode (--print-episodes, the SB3 baseline)
+        parts.append(f"last return {status['last_return']:.1f}" + (f" ({mean})" if mean else ""))
+    elif mean:
+        parts.append(f"return {mean}")
     return ", ".join(parts)
 
 

@@ -12,8 +12,11 @@ Everything after `--` is passed to every run. Each run is started as
 
 where NAME is the config's file stem (`vsop_no_relu`), or the script's stem
 when the run has no config (`--configs` left out, or the word `none` among the
-configs).  Runs are started with `--cwd` (default: the current directory;
-created if missing) as their working directory, so their tensorboard folders
+configs).  With `--pair`, the i-th script runs with the i-th config only
+(`--scripts vsop_discrete.py ppo_discrete.py --configs configs/classic/vsop.toml
+configs/classic/ppo.toml --pair`: each script with its own preset).  Runs are
+started with `--cwd` (default: the current directory; created if missing) as
+their working directory, so their tensorboard folders
 land in `CWD/runs/`; each run's stdout and stderr go to
 `CWD/runs/benchmark_logs/`.  Give each grid a folder of its own, so that
 report.py reads that grid and nothing else.
@@ -362,12 +365,13 @@ def load_config_values(path: Path) -> tuple:
 
 
 def build_grid(
-    scripts: list[Path], configs: list[Path | None], env_ids: list[str], seeds: list[int], extra: list[str]
+    pairs: list[tuple[Path, Path | None]], env_ids: list[str], seeds: list[int], extra: list[str]
 ) -> list[Run]:
-    identity = {c: (config_identity(c), load_config_values(c) if c else ()) for c in configs}
+    """The runs of each (script, config) pair on each env id and seed."""
+    identity = {c: (config_identity(c), load_config_values(c) if c else ()) for _, c in pairs}
     # Seeds outermost, so that a grid cut short still has every config on every env.
     runs = []
-    for seed, env_id, script, config in itertools.product(seeds, env_ids, scripts, configs):
+    for seed, env_id, (script, config) in itertools.product(seeds, env_ids, pairs):
         run = Run(script, config, env_id, seed, tuple(extra), *identity[config])
         if run not in runs:
             runs.append(run)
@@ -375,9 +379,12 @@ def build_grid(
     for run in runs:
         other = owners.setdefault((run.exp_name, run.env_id, run.seed), run)
         if other is not run:
+            advice = "give the configs distinct file names"
+            if other.script != run.script:
+                advice = "--pair runs each script with its own config; or " + advice
             raise UsageError(
                 f"exp name {run.exp_name!r} would be used by both {other.script.name}"
-                f" {other.config or ''} and {run.script.name} {run.config or ''}; give the configs distinct file names"
+                f" {other.config or ''} and {run.script.name} {run.config or ''}; {advice}"
             )
     return runs
 
@@ -794,6 +801,11 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
     p = ArgumentParser(prog="run.py", description=__doc__)
     p.add_argument("--scripts", nargs="+", required=True, help="training scripts")
     p.add_argument("--configs", nargs="+", default=["none"], help="TOML configs; 'none' for a run without one")
+    p.add_argument(
+        "--pair",
+        action="store_true",
+        help="run the i-th script with the i-th config (as many of each), not every script with every config",
+    )
     p.add_argument("--env-ids", nargs="+", required=True, help="Gymnasium env ids")
     p.add_argument("--seeds", nargs="+", type=int, default=[1], help="seeds of each run")
     p.add_argument("--workers", type=int, default=None, help="runs at a time (default: cores / CPUs per run)")
@@ -834,10 +846,11 @@ def parse_args(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
 @exit_on_usage_error
 def main(argv: list[str] | None = None) -> int:
     args, extra = parse_args(sys.argv[1:] if argv is None else argv)
-    scripts = list(dict.fromkeys(require_file(s, "script") for s in args.scripts))
-    configs: list[Path | None] = list(
-        dict.fromkeys(None if c.lower() == "none" else require_file(c, "config") for c in args.configs)
-    )
+    scripts = [require_file(s, "script") for s in args.scripts]
+    configs = [None if c.lower() == "none" else require_file(c, "config") for c in args.configs]
+    if args.pair and len(scripts) != len(configs):
+        raise UsageError(f"--pair needs as many configs as scripts, got {len(configs)} for {len(scripts)}")
+    pairs = zip(scripts, configs) if args.pair else itertools.product(scripts, configs)
     cwd = Path(args.cwd).resolve()
     if cwd.exists() and not cwd.is_dir():
         raise UsageError(f"--cwd is not a directory: {args.cwd}")
@@ -845,7 +858,7 @@ def main(argv: list[str] | None = None) -> int:
     ledger_path, log_dir = runs_dir / LEDGER_NAME, runs_dir / LOG_DIR_NAME
     python = args.python or sys.executable
 
-    grid = build_grid(scripts, configs, args.env_ids, args.seeds, extra)
+    grid = build_grid(list(dict.fromkeys(pairs)), args.env_ids, args.seeds, extra)
     records = read_ledger(ledger_path)
     finished = {run for run in grid if is_finished(records.get(run.key), runs_dir)}
     exported_elsewhere = exported_keys(args.skip_exported) if args.skip_exported else set()

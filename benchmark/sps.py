@@ -98,7 +98,7 @@ def has_flag(args: list[str] | tuple[str, ...], flag: str) -> bool:
 
 
 def sps_from_run(run_dir: Path) -> tuple[float, int]:
-    """(steps per second between the first and last charts/SPS points, number of points)."""
+    """(steps per second between the first and last charts/SPS points, the last point's step)."""
     points = load_scalars(run_dir, (SPS_TAG,))[SPS_TAG]
     if len(points) < 2:
         raise MeasureError(
@@ -108,7 +108,7 @@ def sps_from_run(run_dir: Path) -> tuple[float, int]:
     (step0, wall0, _), (step1, wall1, _) = points[0], points[-1]
     if wall1 <= wall0 or step1 <= step0:
         raise MeasureError(f"{run_dir.name}: {SPS_TAG} points do not advance in steps and time")
-    return (step1 - step0) / (wall1 - wall0), len(points)
+    return (step1 - step0) / (wall1 - wall0), step1
 
 
 def measure_once(
@@ -120,13 +120,15 @@ def measure_once(
     threads: int = 1,
     python: str | None = None,
     timeout: float | None = None,
-) -> float:
+) -> tuple[float, float]:
+    """(SPS, start-up seconds): the start-up is the child's wall time less its steps at that SPS, the cost of
+    interpreter, imports, env creation and compilation that a longer run does not pay again."""
     cmd = [python or sys.executable, str(variant.script), "--env-id", env_id, "--seed", str(seed), "--exp-name", "sps"]
     if not has_flag(variant.args, "--total-timesteps") and not has_flag(extra, "--total-timesteps"):
         cmd += ["--total-timesteps", str(total_timesteps)]
     cmd += list(variant.args) + list(extra)
     with tempfile.TemporaryDirectory(prefix="sps-") as tmp:
-        log = Path(tmp) / "child.log"
+        log, started = Path(tmp) / "child.log", time.monotonic()
         with log.open("w") as out:
             try:
                 rc = subprocess.call(
@@ -140,6 +142,7 @@ def measure_once(
                 )
             except subprocess.TimeoutExpired:
                 raise MeasureError(f"{variant.label}: timed out after {timeout:.0f}s: {shell_join(cmd)}") from None
+        wall = time.monotonic() - started
         if rc != 0:
             tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:])
             raise MeasureError(f"{variant.label}: exit {rc}: {shell_join(cmd)}\n{tail}")
@@ -148,8 +151,8 @@ def measure_once(
             raise MeasureError(
                 f"{variant.label}: expected one run folder with event files, found {len(runs)}: {shell_join(cmd)}"
             )
-        sps, _ = sps_from_run(runs[0])
-        return sps
+        sps, steps = sps_from_run(runs[0])
+        return sps, wall - steps / sps
 
 
 def measure(
@@ -162,37 +165,62 @@ def measure(
     threads: int = 1,
     python: str | None = None,
     timeout: float | None = None,
-) -> dict[str, list[float]]:
-    """SPS of each variant, `repeats` times, interleaved: {label: [sps per repeat]}."""
+) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """SPS and start-up seconds of each variant, `repeats` times, interleaved: {label: [value per repeat]} each."""
     results: dict[str, list[float]] = {v.label: [] for v in variants}
+    startups: dict[str, list[float]] = {v.label: [] for v in variants}
     for r in range(repeats):
         for v in variants:
             t0 = time.time()
-            sps = measure_once(v, env_id, total_timesteps, extra, seed, threads, python, timeout)
+            sps, startup = measure_once(v, env_id, total_timesteps, extra, seed, threads, python, timeout)
             results[v.label].append(sps)
+            startups[v.label].append(startup)
             print(
-                f"repeat {r + 1}/{repeats}: {v.label}: {sps:.0f} SPS ({time.time() - t0:.0f}s)",
+                f"repeat {r + 1}/{repeats}: {v.label}: {sps:.0f} SPS, start-up {startup:.1f}s "
+                f"({time.time() - t0:.0f}s)",
                 file=sys.stderr,
                 flush=True,
             )
-    return results
+    return results, startups
 
 
-def format_table(results: dict[str, list[float]], env_id: str, base: str | None = None) -> str:
-    """Markdown table of the median SPS of each command and its ratio to `base` (default: the first command)."""
+def format_table(
+    results: dict[str, list[float]],
+    env_id: str,
+    base: str | None = None,
+    startups: dict[str, list[float]] | None = None,
+) -> str:
+    """Markdown table of the median SPS of each command and its ratio to `base` (default: the first command);
+    with startups, also the median start-up and the budget from which a command's wall time beats base's."""
     labels = list(results)
     base = base or labels[0]
     medians = {k: statistics.median(v) for k, v in results.items()}
-    lines = [
-        f"| command ({env_id}) | median SPS | ratio to `{base}` | median ratio within a repeat | SPS per repeat |",
-        "|---|---:|---:|---:|---|",
-    ]
+    header = f"| command ({env_id}) | median SPS | ratio to `{base}` | median ratio within a repeat | SPS per repeat |"
+    rule = "|---|---:|---:|---:|---|"
+    if startups is not None:
+        header, rule = header + f" start-up s | wall time against `{base}`'s |", rule + "---:|---|"
+    lines = [header, rule]
     for k in labels:
         runs = ", ".join(f"{x:.0f}" for x in results[k])
         # the two runs of one repeat ran minutes apart at most, so their ratio is steadier on a noisy machine
         paired = statistics.median(x / y for x, y in zip(results[k], results[base]))
-        lines.append(f"| `{k}` | {medians[k]:.0f} | {medians[k] / medians[base]:.2f} | {paired:.2f} | {runs} |")
+        line = f"| `{k}` | {medians[k]:.0f} | {medians[k] / medians[base]:.2f} | {paired:.2f} | {runs} |"
+        if startups is not None:
+            startup, base_startup = statistics.median(startups[k]), statistics.median(startups[base])
+            line += f" {startup:.1f} | {break_even(startup, medians[k], base_startup, medians[base])} |"
+        lines.append(line)
     return "\n".join(lines) + "\n"
+
+
+def break_even(startup: float, sps: float, base_startup: float, base_sps: float) -> str:
+    """Which command of two takes less wall time, by budget, where each takes start-up + steps / SPS."""
+    if startup == base_startup and sps == base_sps:
+        return "the same"
+    faster, sooner = sps >= base_sps, startup <= base_startup
+    if faster == sooner or sps == base_sps:
+        return "less at every budget" if sooner else "more at every budget"
+    steps = (startup - base_startup) / (1 / base_sps - 1 / sps)
+    return f"less beyond {steps:,.0f} steps" if sps > base_sps else f"less below {steps:,.0f} steps"
 
 
 def add_common_args(p: ArgumentParser, total_default: int) -> None:
@@ -214,7 +242,7 @@ def check_common_args(args) -> None:
 
 def run_and_print(variants: list[Variant], args, extra: list[str], base: str | None = None) -> int:
     try:
-        results = measure(
+        results, startups = measure(
             variants,
             args.env_id,
             args.total_timesteps,
@@ -227,12 +255,14 @@ def run_and_print(variants: list[Variant], args, extra: list[str], base: str | N
     except MeasureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(format_table(results, args.env_id, base), end="")
+    print(format_table(results, args.env_id, base, startups), end="")
     threads = f"{args.threads} BLAS/OpenMP thread(s)" if args.threads else "default threads"
     print(
         f"\nSPS: env steps per second from the end of the first iteration to the end of the last"
         f" (wall times of the {SPS_TAG} points); median of {args.repeats} interleaved repeats;"
         f" {args.total_timesteps} steps per run unless a command sets its own; {threads} per child."
+        " Start-up: a run's wall time less its steps at its SPS (imports, envs, compilation); the last column"
+        " compares start-up + steps / SPS."
     )
     return 0
 

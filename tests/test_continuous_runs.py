@@ -59,7 +59,7 @@ def assert_clean_exit(result, code):
 @pytest.mark.parametrize(
     "script, env_id, num_envs, extra",
     [(script, "Hopper-v4", 1, ["--compile"]) for script in SCRIPTS]
-    + [("vsop_continuous", "Hopper-v5", 2, ["--num-envs", "2", "--async-envs"])],
+    + [("vsop_continuous", "Hopper-v5", 2, ["--num-envs", "2", "--async-envs", "--print-episodes"])],
 )
 @pytest.mark.slow
 def test_two_iterations_write_every_tag(tmp_path, script, env_id, num_envs, extra):
@@ -81,7 +81,9 @@ def test_two_iterations_write_every_tag(tmp_path, script, env_id, num_envs, extr
     )
     assert "out of date" not in result.stderr and "settotalmass" not in result.stderr + result.stdout
     returns = logged["charts/episodic_return"]
-    assert len(returns) == result.stdout.count("episodic_return=") > 0
+    # a line per episode with --print-episodes only, as many as were logged
+    printed = len(returns) if "--print-episodes" in extra else 0
+    assert len(returns) > 0 and result.stdout.count("episodic_return=") == printed
     assert all(0 < step <= steps for step, _ in returns)
     histograms = {f"histograms/{name}" for name in load_script(script).advantage_histograms(FAKE_BATCH)}
     assert histograms == set(histogram_tags(run_dir)) and "histograms/advantages" in histograms

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -310,6 +311,9 @@ def test_log_status_reads_the_scripts_lines(tmp_path: Path):
     with log.open("a") as f:  # a long log: only its ends are read, and the line cut at the tail's start is not
         f.write("x" * 70000 + "global_step=999999\n" + "iteration 2/1464, global_step=4096, SPS=790, ETA=1:00:00\n")
     assert common.log_status(log, tail=1000) == {"total": 3_000_000, "step": 4096, "sps": 790}
+    # the scripts' own logs print no episode (without --print-episodes): the mean of the iteration lines
+    status = {"total": 3_000_000, "step": 4096, "sps": 790, "mean_return": 12.3}
+    assert common.format_status(status) == "step 4,096/3,000,000, 790 SPS, return mean of 20: 12.3"
     assert common.format_status({}) == "starting (no step in its log yet)"
     assert common.log_status(tmp_path / "missing.log") == {}
 
@@ -453,6 +457,25 @@ def test_help_shows_defaults(grid_dir: Path):
     assert "--seeds SEEDS [SEEDS ...] seeds of each run (default: 1)" in flat
     assert "start nothing (default" not in flat  # an off switch's default says nothing
     assert "    PYTHON SCRIPT --env-id ENV" in result.stdout  # the docstring as written
+
+
+def test_pair_runs_each_script_with_its_own_config(grid_dir: Path):
+    (grid_dir / "other.py").write_text(STANDIN)
+    pair = ["--scripts", "train.py", "other.py", "--configs", "fast.toml", "slow.toml", "--env-ids", "Toy-v0"]
+    crossed = run_tool(*pair, "--dry-run", cwd=grid_dir)  # both scripts would log as exp name fast
+    assert crossed.returncode == 2 and crossed.stderr.count("\n") == 1
+    assert "exp name 'fast' would be used by both" in crossed.stderr and "--pair runs each script" in crossed.stderr
+    paired = run_tool(*pair, "--pair", "--seeds", "1", "2", "--dry-run", cwd=grid_dir)
+    assert paired.returncode == 0, paired.stderr
+    commands = [line for line in paired.stdout.splitlines() if line.startswith("(cd ")]
+    ran = [re.search(r"(\w+\.py) .*--seed (\d).*--config \S*?(\w+\.toml)", c).group(1, 3, 2) for c in commands]
+    assert ran == [("train.py", "fast.toml", "1"), ("other.py", "slow.toml", "1")] + [
+        ("train.py", "fast.toml", "2"),
+        ("other.py", "slow.toml", "2"),
+    ]
+    uneven = run_tool(*pair, "--configs", "fast.toml", "--pair", "--dry-run", cwd=grid_dir)
+    assert uneven.returncode == 2
+    assert uneven.stderr == "error: --pair needs as many configs as scripts, got 1 for 2\n"
 
 
 def test_dry_run_starts_nothing(grid_dir: Path):

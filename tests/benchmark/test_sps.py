@@ -87,6 +87,17 @@ def test_table_ratio_within_repeats_differs_from_ratio_of_medians():
     assert "| `b` | 200 | 1.82 | 2.00 | 200, 120, 220 |" in table
 
 
+def test_break_even_of_start_up_and_speed():
+    # 10 s more start-up at 2000 SPS instead of 1000: 10 s = n / 1000 - n / 2000 at n = 20,000 steps
+    assert sps.break_even(15.0, 2000.0, 5.0, 1000.0) == "less beyond 20,000 steps"
+    assert sps.break_even(5.0, 1000.0, 15.0, 2000.0) == "less below 20,000 steps"
+    assert sps.break_even(5.0, 2000.0, 15.0, 1000.0) == "less at every budget"
+    assert sps.break_even(15.0, 1000.0, 5.0, 1000.0) == "more at every budget"
+    assert sps.break_even(5.0, 1000.0, 5.0, 1000.0) == "the same"
+    table = sps.format_table({"a": [1000.0], "b": [2000.0]}, "Toy-v0", startups={"a": [5.0], "b": [15.0]})
+    assert "| `b` | 2000 | 2.00 | 2.00 | 2000 | 15.0 | less beyond 20,000 steps |" in table
+
+
 def test_too_short_run_is_an_error(standin: Path, capsys, monkeypatch):
     monkeypatch.chdir(standin)
     rc = sps.main(
@@ -223,8 +234,8 @@ def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, mo
     out = capsys.readouterr().out
     assert "env of ppo_continuous.py (2 envs)" in out and "3,000 steps at" in out
     (run,) = (tmp_path / "runs").iterdir()
-    rate, points = sps.sps_from_run(run)
-    assert points == 3 and rate > 0  # at steps 1000, 2000 and 3000
+    rate, last_step = sps.sps_from_run(run)
+    assert last_step == 3000 and rate > 0  # points at steps 1000, 2000 and 3000
     # actions uniform in Pendulum's box [-2, 2], not in the real line of the ClipAction-wrapped vector env
     space = random_actions.action_space("Pendulum-v1", 2)
     space.seed(0)
