@@ -597,26 +597,10 @@ def validate_args(args: Args) -> None:
         close = difflib.get_close_matches(args.env_id, MUJOCO_TASKS, n=3)
         hint = f"did you mean {', '.join(close)}?" if close else f"one of {', '.join(MUJOCO_TASKS)}"
         raise UsageError(f"{args.env_id!r} is not one of EnvPool's MuJoCo tasks; {hint}")
-    for name in (
-        "total_timesteps",
-        "num_envs",
-        "num_steps",
-        "num_minibatches",
-        "update_epochs",
-        "width",
-    ):
-        if getattr(args, name) <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("learning_rate", "max_grad_norm", "adam_eps"):
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0 <= getattr(args, name) <= 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(args, name)}")
-    if args.log_every <= 0:
-        raise UsageError(f"--log-every must be positive, got {args.log_every}")
-    if args.checkpoint_every < 0 or args.eval_episodes < 0:
-        raise UsageError("--checkpoint-every and --eval-episodes must not be negative")
+    positive = "total_timesteps num_envs num_steps num_minibatches update_epochs width log_every"
+    require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
+    require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
+    require(args, "checkpoint_every eval_episodes torch_threads env_threads", lambda v: v >= 0, "must not be negative")
     batch_size = args.num_envs * args.num_steps
     if batch_size % args.num_minibatches:
         raise UsageError(
@@ -630,10 +614,14 @@ def validate_args(args: Args) -> None:
         raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
-    for name in ("torch_threads", "env_threads"):
-        if getattr(args, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     validate_algorithm_args(args)
+
+
+def require(args: Args, names: str, ok, what: str) -> None:
+    """The error of the first of the fields `names` (space-separated) whose value is not ok: --name {what}, got v."""
+    for name in names.split():
+        if not ok(getattr(args, name)):
+            raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
 
 
 # ---------------------------------------------------------------- environments
@@ -878,15 +866,11 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
-    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
-    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
-    of its first iteration."""
-    saved = rng["cuda"]
-    if isinstance(saved, list):
-        saved = saved[0] if saved else None
-    if saved is not None:
-        torch.cuda.set_rng_state(saved)
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one,
+    else (a checkpoint saved on the CPU) to a seed drawn from its CPU state, where the run's seed would replay
+    the CUDA stream of its first iteration."""
+    if rng["cuda"] is not None:
+        torch.cuda.set_rng_state(rng["cuda"])
     else:
         torch.cuda.manual_seed(seed_from_state(rng["torch"]))
 
@@ -967,65 +951,57 @@ class StopRequest:
 
 
 class Progress:
-    """A progress bar on a terminal, otherwise one plain line every log_every steps; also measures the SPS.
-
-    The SPS counts from the end of the first iteration of this invocation, which includes torch.compile's
-    compilation: it is the speed of training, not of start-up.
-    """
+    """A progress bar on a terminal (--progress), plain lines otherwise; also measures the SPS, from the end of
+    the first iteration of this invocation on: that iteration includes torch.compile's compilation."""
 
     def __init__(self, args: Args, num_iterations: int, global_step: int):
         self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
         self.returns = collections.deque(maxlen=20)
-        self.start = None  # (time, global_step) at the end of this invocation's first iteration
-        self.announced = False  # the expected time has been printed
-        self.bar = None
-        if args.progress:
-            self.bar = tqdm(
-                total=self.total_steps,
-                initial=global_step,
-                unit="step",
-                dynamic_ncols=True,
-                file=sys.stdout,
-                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
-            )
+        self.start, self.announced = None, False  # (time, global_step) at the end of the first iteration
+        self.bar = tqdm(
+            total=self.total_steps,
+            initial=global_step,
+            unit="step",
+            dynamic_ncols=True,
+            file=sys.stdout,
+            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
+            disable=not args.progress,
+        )
 
     def print(self, message: str) -> None:
-        if self.bar is not None:
-            self.bar.write(message)
-        else:
+        if self.bar.disable:
             print(message, flush=True)
+        else:
+            self.bar.write(message)
 
     def episode(self, episodic_return: float) -> None:
         self.returns.append(episodic_return)
 
     def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
         """The end of an iteration, shown if show; returns the SPS so far if shown (None after the first iteration)."""
-        now, sps, eta = time.time(), None, "n/a"
         if self.start is None:
-            self.start = (now, global_step)
-        elif show:
-            sps = int((global_step - self.start[1]) / (now - self.start[0]))
-            eta = str(datetime.timedelta(seconds=(self.total_steps - global_step) // max(sps, 1)))
-            if not self.announced and global_step < self.total_steps:
-                self.announced = True
-                self.print(f"{sps} SPS: about {eta} for the remaining {self.total_steps - global_step:,} steps")
+            self.start = (time.time(), global_step)
         if not show:
             return None
+        sps, eta, left = None, "n/a", self.total_steps - global_step
+        if global_step > self.start[1]:
+            sps = int((global_step - self.start[1]) / (time.time() - self.start[0]))
+            eta = str(datetime.timedelta(seconds=left // max(sps, 1)))
+            if not self.announced and left > 0:
+                self.announced = True
+                self.print(f"{sps} SPS: about {eta} for the remaining {left:,} steps")
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
-        if self.bar is not None:
-            self.bar.update(global_step - self.bar.n)
-            self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
-        else:
-            print(
+        self.bar.update(global_step - self.bar.n)
+        self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        if self.bar.disable:
+            self.print(
                 f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
-                f"mean_return(last 20)={mean_return}, ETA={eta}",
-                flush=True,
+                f"mean_return(last 20)={mean_return}, ETA={eta}"
             )
         return sps
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
