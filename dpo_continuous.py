@@ -70,7 +70,7 @@ class Args:
     torch_threads: int = 1
     """CPU threads for torch; one is fastest for these small networks"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    """compile the loss and its gradient with torch.compile (5 to 25 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -836,11 +836,15 @@ def restore_checkpoint(
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one,
-    else (a checkpoint saved on the CPU) to a seed drawn from its CPU state, where the run's seed would replay
-    the CUDA stream of its first iteration."""
-    if rng["cuda"] is not None:
-        torch.cuda.set_rng_state(rng["cuda"])
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
     else:
         torch.cuda.manual_seed(seed_from_state(rng["torch"]))
 

@@ -61,7 +61,7 @@ class Args:
     torch_threads: int = 1
     """CPU threads for torch; more can speed up the CNN on an idle CPU of many cores, and slow it down on a busy one"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    """compile the loss and its gradient with torch.compile (5 to 25 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -219,14 +219,14 @@ class Agent(nn.Module):
     def log_prob_entropy_value(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """log pi(action|obs), the policy's entropy and V(obs), from one pass through the torso."""
         hidden = self.features(obs)
-        log_probs = F.log_softmax(self.actor(hidden), dim=-1)
-        entropy = -(log_probs.exp() * log_probs).sum(-1)
-        return log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1), entropy, self.critic(hidden).squeeze(-1)
+        return *categorical_log_prob_entropy(self.actor(hidden), action), self.critic(hidden).squeeze(-1)
 
 
-def categorical_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """log softmax(logits)[action]."""
-    return F.log_softmax(logits, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+def categorical_log_prob_entropy(logits: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """log softmax(logits)[action], and the entropy -sum(pi log pi) of the policy pi = softmax(logits)."""
+    log_probs = F.log_softmax(logits, dim=-1)
+    entropy = -(log_probs.exp() * log_probs).sum(-1)
+    return log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1), entropy
 
 
 def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
@@ -356,7 +356,8 @@ def collect_rollout(
         for _, episodic_return, length in episodes:
             on_episode("charts", step, episodic_return, length)
         step += 1
-    return Batch(obs, actions, categorical_log_prob(logits, actions), rewards, dones, next_obs)
+    logprobs, _ = categorical_log_prob_entropy(logits, actions)
+    return Batch(obs, actions, logprobs, rewards, dones, next_obs)
 
 
 def values_for_gae(batch: Batch, value_fn) -> tuple[np.ndarray, np.ndarray]:
@@ -809,11 +810,15 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one,
-    else (a checkpoint saved on the CPU) to a seed drawn from its CPU state, where the run's seed would replay
-    the CUDA stream of its first iteration."""
-    if rng["cuda"] is not None:
-        torch.cuda.set_rng_state(rng["cuda"])
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
     else:
         torch.cuda.manual_seed(seed_from_state(rng["torch"]))
 

@@ -74,7 +74,7 @@ class Args:
     torch_threads: int = 1
     """CPU threads for torch; one is fastest for these small networks"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    """compile the loss and its gradient with torch.compile (5 to 25 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -304,14 +304,14 @@ class Agent(nn.Module):
         return torch.multinomial(F.softmax(logits, dim=-1), 1).squeeze(-1), logits
 
     def log_prob_entropy(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        log_probs = F.log_softmax(self.actor(obs), dim=-1)
-        entropy = -(log_probs.exp() * log_probs).sum(-1)
-        return log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1), entropy
+        return categorical_log_prob_entropy(self.actor(obs), action)
 
 
-def categorical_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """log softmax(logits)[action]."""
-    return F.log_softmax(logits, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+def categorical_log_prob_entropy(logits: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """log softmax(logits)[action], and the entropy -sum(pi log pi) of the policy pi = softmax(logits)."""
+    log_probs = F.log_softmax(logits, dim=-1)
+    entropy = -(log_probs.exp() * log_probs).sum(-1)
+    return log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1), entropy
 
 
 def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
@@ -412,7 +412,7 @@ def collect_rollout(
                 on_episode(step, float(episode["r"][e]), int(episode["l"][e]))
     obs, actions = torch.from_numpy(obs).to(device), torch.stack(actions)
     # log-probabilities under the policy each action was sampled from, computed once for the whole rollout
-    logprobs = categorical_log_prob(torch.stack(logits), actions)
+    logprobs, _ = categorical_log_prob_entropy(torch.stack(logits), actions)
     next_obs_t = torch.tensor(next_obs, dtype=torch.float32, device=device)
     return Batch(obs, actions, logprobs, rewards, dones, terminated, next_obs_t, final_obs), next_obs
 
@@ -933,11 +933,15 @@ def restore_checkpoint(
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one,
-    else (a checkpoint saved on the CPU) to a seed drawn from its CPU state, where the run's seed would replay
-    the CUDA stream of its first iteration."""
-    if rng["cuda"] is not None:
-        torch.cuda.set_rng_state(rng["cuda"])
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
     else:
         torch.cuda.manual_seed(seed_from_state(rng["torch"]))
 

@@ -74,7 +74,7 @@ class Args:
     env_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, one per core)")] = 0
     """EnvPool's worker threads; 0: one per core"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (the first update takes some seconds longer)"""
+    """compile the loss and its gradient with torch.compile (5 to 25 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -953,11 +953,15 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one,
-    else (a checkpoint saved on the CPU) to a seed drawn from its CPU state, where the run's seed would replay
-    the CUDA stream of its first iteration."""
-    if rng["cuda"] is not None:
-        torch.cuda.set_rng_state(rng["cuda"])
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
+    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
+    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
+    of its first iteration."""
+    saved = rng["cuda"]
+    if isinstance(saved, list):
+        saved = saved[0] if saved else None
+    if saved is not None:
+        torch.cuda.set_rng_state(saved)
     else:
         torch.cuda.manual_seed(seed_from_state(rng["torch"]))
 

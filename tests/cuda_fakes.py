@@ -116,11 +116,13 @@ def tiny_setup(module, num_minibatches: int):
 
 
 def check_restore_cuda_rng(module, calls: list) -> None:
-    """restore_cuda_rng, under running_on_one_gpu (whose calls are `calls`): a CUDA state restores itself, and
-    a CPU checkpoint's None seeds the GPU from the CPU state."""
+    """restore_cuda_rng, under running_on_one_gpu (whose calls are `calls`): a list of states (earlier versions')
+    restores its first, a state itself, and a CPU checkpoint's None seeds the GPU from the CPU state."""
+    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
     module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
     module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
     assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in calls] == [
+        ("set_rng_state", 3),
         ("set_rng_state", 5),
         ("manual_seed", module.seed_from_state(torch.get_rng_state())),
     ]

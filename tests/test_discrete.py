@@ -63,9 +63,9 @@ def test_log_prob_and_entropy_are_those_of_torch_s_categorical(module):
     assert torch.allclose(entropy, reference.entropy(), atol=1e-6)
     logits = torch.randn(7, 4, 6) * 5
     chosen = torch.randint(6, (7, 4))
-    assert torch.allclose(
-        module.categorical_log_prob(logits, chosen), Categorical(logits=logits).log_prob(chosen), atol=1e-5
-    )
+    logprob, entropy = module.categorical_log_prob_entropy(logits, chosen)
+    assert torch.allclose(logprob, Categorical(logits=logits).log_prob(chosen), atol=1e-5)
+    assert torch.allclose(entropy, Categorical(logits=logits).entropy(), atol=1e-5)
 
 
 def test_actions_are_sampled_from_the_softmax_of_the_logits():

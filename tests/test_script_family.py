@@ -248,5 +248,7 @@ def test_twin_comparison_finds_a_changed_line(tmp_path):
 
 
 def test_the_discrete_family_s_categorical_log_prob_is_the_procgen_family_s():
-    versions = {definitions(path)["categorical_log_prob"] for path in FAMILIES["discrete"] + FAMILIES["procgen"]}
+    versions = {
+        definitions(path)["categorical_log_prob_entropy"] for path in FAMILIES["discrete"] + FAMILIES["procgen"]
+    }
     assert len(versions) == 1
