@@ -898,7 +898,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"nothing to run: all {len(grid)} runs already finished")
         return 0
     if to_resume:
-        print(f"continuing {plural(len(to_resume), 'run')} that were stopped early from their checkpoints")
+        were = "was" if len(to_resume) == 1 else "were"
+        print(f"continuing {plural(len(to_resume), 'run')} that {were} stopped early from their checkpoints")
 
     log_dir.mkdir(parents=True, exist_ok=True)
     ledger = Ledger(ledger_path, cwd)

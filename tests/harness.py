@@ -1,5 +1,6 @@
 """Shared helpers for the tests of every training script: import a script, run it, read its logs."""
 
+import dataclasses
 import importlib.util
 import os
 import signal
@@ -7,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,3 +75,25 @@ def histogram_tags(run_dir: Path) -> list[str]:
     events = EventAccumulator(str(run_dir), size_guidance={"histograms": 0})
     events.Reload()
     return events.Tags()["histograms"]
+
+
+def saved_run(module, folder: Path, **overrides):
+    """A run folder with model.pt and checkpoint.pt of an untrained Hopper-v4 agent whose env has seen some
+    steps (observation statistics that are not the identity) and whose first mean overshoots the action box."""
+    folder.mkdir(parents=True, exist_ok=True)
+    args = module.Args(env_id="Hopper-v4", save_model=True, cuda=False, progress=False, **overrides)
+    envs = module.make_envs(args, 1)
+    envs.reset(seed=0)
+    for _ in range(50):
+        envs.step(envs.action_space.sample())
+    stats = module.env_statistics(envs, args)
+    envs.close()
+    torch.manual_seed(0)
+    agent = module.Agent(11, 3, args)
+    with torch.no_grad():
+        agent.actor_mean[-1].bias[0] = 5.0  # the first action's mean outside [-1, 1]
+    model_args = dataclasses.replace(args, eval_episodes=0)  # model.pt only, no evaluation
+    module.save_and_evaluate(agent, model_args, folder.name, folder, stats, torch.device("cpu"), 100)
+    optimizer = module.make_optimizer(agent, args)
+    module.save_checkpoint(folder / "checkpoint.pt", agent, optimizer, stats, args, 100, 1)
+    return args, agent, stats

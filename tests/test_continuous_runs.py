@@ -6,17 +6,12 @@ vsop_continuous.py.
 """
 
 import math
-import random
-import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_in_process, run_script, scalars, script_env
+from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_in_process, run_script, scalars
 
 vsop = load_script("vsop_continuous")
 SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
@@ -237,62 +232,6 @@ def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, scr
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert state["iteration"] == 0 and state["global_step"] == 0
     assert all(torch.isfinite(v).all() for v in state["agent"].values())
-
-
-@pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.slow
-def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, script):
-    module = load_script(script)
-    flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
-    proc = subprocess.Popen(
-        [sys.executable, str(ROOT / f"{script}.py"), *flags],
-        cwd=tmp_path,
-        env=script_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.time() + 120
-    while not list(tmp_path.glob("runs/*/checkpoint.pt")) and time.time() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == module.EXIT_STOPPED == 75, err  # stopped early, resumable: not "finished"
-    (run_dir,) = run_dirs(tmp_path)
-    assert "SIGTERM: stopping after this iteration" in err and f"continue with --resume runs/{run_dir.name}" in out
-    stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert 1 <= stopped["iteration"] < 12
-
-    # the state right after loading equals the checkpoint's
-    args = module.dataclasses.replace(module.Args(**{**stopped["args"], "progress": False}))
-    envs = module.make_envs(args, args.num_envs)
-    agent = module.Agent(11, 3, args)
-    optimizer = module.make_optimizer(agent, args)
-    random.seed(123), np.random.seed(123), torch.manual_seed(123)  # states that differ from the checkpoint's
-    module.restore_checkpoint(stopped, agent, optimizer, envs)
-    assert random.getstate() == stopped["rng"]["python"]
-    numpy_state = np.random.get_state()
-    assert numpy_state[0] == stopped["rng"]["numpy"][0] and np.array_equal(numpy_state[1], stopped["rng"]["numpy"][1])
-    assert numpy_state[2:] == stopped["rng"]["numpy"][2:]
-    assert torch.equal(torch.get_rng_state(), stopped["rng"]["torch"])
-    assert all(torch.equal(agent.state_dict()[k], v) for k, v in stopped["agent"].items())
-    restored_rms = envs.get_attr("obs_rms")[0]
-    assert np.array_equal(restored_rms.mean, stopped["env_statistics"]["obs_rms"][0].mean)
-    assert restored_rms.count == stopped["env_statistics"]["obs_rms"][0].count
-    assert envs.get_attr("return_rms")[0].var == stopped["env_statistics"]["return_rms"][0].var
-    assert optimizer.state_dict()["state"][0]["step"] == stopped["optimizer"]["state"][0]["step"]
-    envs.close()
-
-    # resumed in this process: the stop and the checkpoint came from a process of its own
-    capsys.readouterr()
-    assert run_in_process(module, ["--resume", f"runs/{run_dir.name}", "--no-progress"], tmp_path) == 0
-    assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in capsys.readouterr().out
-    assert run_dirs(tmp_path) == [run_dir]
-    steps = [step for step, _ in scalars(run_dir)["charts/learning_rate"]]
-    assert steps == list(range(256, 256 * 13, 256))  # monotonic, each iteration once, ending at total_timesteps
-
-    assert run_in_process(module, ["--resume", str(run_dir / "checkpoint.pt")], tmp_path) == 0
-    assert "already finished at global_step=3072; nothing to do" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("script", SCRIPTS)

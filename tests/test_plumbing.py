@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, load_script, script_env
+from tests.harness import ROOT, load_script, saved_run, script_env
 from tests.procgen_fakes import FakeProcgen
 
 SCRIPTS = sorted(p.stem for p in [*ROOT.glob("*_continuous.py"), *ROOT.glob("*_procgen.py")])
@@ -85,28 +85,6 @@ def test_ctrl_c_twice_in_the_first_iteration_says_nothing_was_kept(tmp_path):
 # ---------------------------------------------------------------- the policy API, continuous scripts
 
 
-def saved_run(module, folder: Path, **overrides):
-    """A run folder with model.pt and checkpoint.pt of an untrained Hopper-v4 agent whose env has seen some
-    steps (observation statistics that are not the identity) and whose first mean overshoots the action box."""
-    folder.mkdir(parents=True, exist_ok=True)
-    args = module.Args(env_id="Hopper-v4", save_model=True, cuda=False, progress=False, **overrides)
-    envs = module.make_envs(args, 1)
-    envs.reset(seed=0)
-    for _ in range(50):
-        envs.step(envs.action_space.sample())
-    stats = module.env_statistics(envs, args)
-    envs.close()
-    torch.manual_seed(0)
-    agent = module.Agent(11, 3, args)
-    with torch.no_grad():
-        agent.actor_mean[-1].bias[0] = 5.0  # the first action's mean outside [-1, 1]
-    model_args = dataclasses.replace(args, eval_episodes=0)  # model.pt only, no evaluation
-    module.save_and_evaluate(agent, model_args, folder.name, folder, stats, torch.device("cpu"), 100)
-    optimizer = module.make_optimizer(agent, args)
-    module.save_checkpoint(folder / "checkpoint.pt", agent, optimizer, stats, args, 100, 1)
-    return args, agent, stats
-
-
 def evaluation_actions(module, args, agent, stats, seeds) -> tuple[np.ndarray, np.ndarray]:
     """(raw first observations, actions) as the evaluation computed them before the policy API: envs that
     normalise observations with the frozen statistics, the Gaussian mean in eval mode, the env's box."""
@@ -170,28 +148,6 @@ def test_a_misspelled_env_id_suggests_only_ids_that_can_train_here():
     assert str(error.value) == "unknown environment id 'Hopperr-v4'; did you mean Hopper-v4, Hopper-v5?"
 
 
-def test_resuming_with_another_env_names_both_and_a_note_names_what_is_not_carried_over(tmp_path, capsys):
-    run = tmp_path / "run"
-    saved_run(vsop, run, eval_episodes=3, capture_video=True)
-    capsys.readouterr()
-    args = vsop.parse_args(["--resume", str(run), "--env-id", "InvertedPendulum-v4"])
-    assert capsys.readouterr().err == (
-        "note: the run was started with --capture-video --eval-episodes 3, which --resume does not carry over "
-        "(a setting of each invocation); give it again to keep it\n"
-    )
-    assert vsop.parse_args(["--resume", str(run), "--eval-episodes", "3", "--capture-video"]).eval_episodes == 3
-    assert capsys.readouterr().err == ""
-    with pytest.raises(vsop.UsageError) as error:
-        vsop.main(args)
-    assert str(error.value) == (
-        f"--resume {run}: the saved network does not match these arguments (the run's Hopper-v4 has observations "
-        "11, actions 3; InvertedPendulum-v4 has observations 4, actions 1)"
-    )
-    with pytest.raises(vsop.UsageError) as error:
-        vsop.main(vsop.parse_args(["--resume", str(run), "--width", "64"]))
-    assert str(error.value).endswith(f"(changed: --width 64 (the run's: {vsop.Args().width}))")
-
-
 # ---------------------------------------------------------------- the policy API, ProcGen scripts
 
 
@@ -222,19 +178,3 @@ def test_procgen_load_policy_acts_as_the_test_envs_do(tmp_path, script):
     with pytest.raises(MODULES[other].UsageError) as error:
         MODULES[other].load_policy(str(tmp_path))
     assert str(error.value) == f"--resume {tmp_path}: a checkpoint of {script}, not of {other}"
-
-
-def test_procgen_resuming_with_another_network_names_the_changed_flag(tmp_path):
-    module = MODULES["vsop_procgen"]
-    args = module.Args(progress=False, cuda=False, compile=False, num_envs=2, num_steps=8, num_minibatches=2)
-    args = dataclasses.replace(args, test_envs=False)
-    agent = module.Agent(15, args)
-    envs = module.EnvPoolVector(FakeProcgen([5, 7]), 2, args.gamma, scale_rewards=True)
-    envs.reset()
-    module.save_checkpoint(tmp_path / "checkpoint.pt", agent, module.make_optimizer(agent, args), envs, args, 16, 1)
-    with pytest.raises(module.UsageError) as error:
-        module.main(module.parse_args(["--resume", str(tmp_path), "--no-spectral-norm"]))
-    assert str(error.value) == (
-        f"--resume {tmp_path}: the saved network does not match these arguments "
-        "(changed: --spectral-norm False (the run's: True))"
-    )

@@ -722,7 +722,7 @@ def test_real_vsop_grid_stopped_continued_and_reported(tmp_path: Path):
     assert "continuing 2 runs that were stopped early from their checkpoints" in again.stdout
     # run.py's progress lines read the script's own log lines
     status = [line for line in again.stdout.splitlines() if line.startswith("  running InvertedPendulum-v4 vsop")]
-    assert any("/10,240, " in line and " SPS, last return " in line for line in status), again.stdout
+    assert any("/10,240, " in line and " SPS, return mean of 20: " in line for line in status), again.stdout
     folders = run_folders(tmp_path)
     assert [f.rsplit("__", 1)[0] for f in folders] == [
         "InvertedPendulum-v4__vsop__1",

@@ -1,0 +1,115 @@
+"""Stopping and resuming: a signal's checkpoint and --resume continuing the run from it exactly, and the
+one-line errors of a resume whose arguments the checkpoint's network does not fit."""
+
+import dataclasses
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from tests.harness import ROOT, load_script, run_dirs, run_in_process, saved_run, scalars, script_env
+from tests.procgen_fakes import FakeProcgen
+
+SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
+vsop = load_script("vsop_continuous")
+SHORT = ["--no-compile", "--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-cuda"]
+SHORT += ["--no-progress"]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.slow
+def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, script):
+    module = load_script(script)
+    flags = ["--env-id", "Hopper-v4", "--total-timesteps", str(256 * 12), "--checkpoint-every", "1", *SHORT]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / f"{script}.py"), *flags],
+        cwd=tmp_path,
+        env=script_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("runs/*/checkpoint.pt")) and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == module.EXIT_STOPPED == 75, err  # stopped early, resumable: not "finished"
+    (run_dir,) = run_dirs(tmp_path)
+    assert "SIGTERM: stopping after this iteration" in err and f"continue with --resume runs/{run_dir.name}" in out
+    stopped = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert 1 <= stopped["iteration"] < 12
+
+    # the state right after loading equals the checkpoint's
+    args = module.dataclasses.replace(module.Args(**{**stopped["args"], "progress": False}))
+    envs = module.make_envs(args, args.num_envs)
+    agent = module.Agent(11, 3, args)
+    optimizer = module.make_optimizer(agent, args)
+    random.seed(123), np.random.seed(123), torch.manual_seed(123)  # states that differ from the checkpoint's
+    module.restore_checkpoint(stopped, agent, optimizer, envs)
+    assert random.getstate() == stopped["rng"]["python"]
+    numpy_state = np.random.get_state()
+    assert numpy_state[0] == stopped["rng"]["numpy"][0] and np.array_equal(numpy_state[1], stopped["rng"]["numpy"][1])
+    assert numpy_state[2:] == stopped["rng"]["numpy"][2:]
+    assert torch.equal(torch.get_rng_state(), stopped["rng"]["torch"])
+    assert all(torch.equal(agent.state_dict()[k], v) for k, v in stopped["agent"].items())
+    restored_rms = envs.get_attr("obs_rms")[0]
+    assert np.array_equal(restored_rms.mean, stopped["env_statistics"]["obs_rms"][0].mean)
+    assert restored_rms.count == stopped["env_statistics"]["obs_rms"][0].count
+    assert envs.get_attr("return_rms")[0].var == stopped["env_statistics"]["return_rms"][0].var
+    assert optimizer.state_dict()["state"][0]["step"] == stopped["optimizer"]["state"][0]["step"]
+    envs.close()
+
+    # resumed in this process: the stop and the checkpoint came from a process of its own
+    capsys.readouterr()
+    assert run_in_process(module, ["--resume", f"runs/{run_dir.name}", "--no-progress"], tmp_path) == 0
+    assert f"resuming runs/{run_dir.name} at global_step={stopped['global_step']}" in capsys.readouterr().out
+    assert run_dirs(tmp_path) == [run_dir]
+    steps = [step for step, _ in scalars(run_dir)["charts/learning_rate"]]
+    assert steps == list(range(256, 256 * 13, 256))  # monotonic, each iteration once, ending at total_timesteps
+
+    assert run_in_process(module, ["--resume", str(run_dir / "checkpoint.pt")], tmp_path) == 0
+    assert "already finished at global_step=3072; nothing to do" in capsys.readouterr().out
+
+
+def test_resuming_with_another_env_names_both_and_a_note_names_what_is_not_carried_over(tmp_path, capsys):
+    run = tmp_path / "run"
+    saved_run(vsop, run, eval_episodes=3, capture_video=True)
+    capsys.readouterr()
+    args = vsop.parse_args(["--resume", str(run), "--env-id", "InvertedPendulum-v4"])
+    assert capsys.readouterr().err == (
+        "note: the run was started with --capture-video --eval-episodes 3, which --resume does not carry over "
+        "(a setting of each invocation); give it again to keep it\n"
+    )
+    assert vsop.parse_args(["--resume", str(run), "--eval-episodes", "3", "--capture-video"]).eval_episodes == 3
+    assert capsys.readouterr().err == ""
+    with pytest.raises(vsop.UsageError) as error:
+        vsop.main(args)
+    assert str(error.value) == (
+        f"--resume {run}: the saved network does not match these arguments (the run's Hopper-v4 has observations "
+        "11, actions 3; InvertedPendulum-v4 has observations 4, actions 1)"
+    )
+    with pytest.raises(vsop.UsageError) as error:
+        vsop.main(vsop.parse_args(["--resume", str(run), "--width", "64"]))
+    assert str(error.value).endswith(f"(changed: --width 64 (the run's: {vsop.Args().width}))")
+
+
+def test_procgen_resuming_with_another_network_names_the_changed_flag(tmp_path):
+    module = load_script("vsop_procgen")
+    args = module.Args(progress=False, cuda=False, compile=False, num_envs=2, num_steps=8, num_minibatches=2)
+    args = dataclasses.replace(args, test_envs=False)
+    agent = module.Agent(15, args)
+    envs = module.EnvPoolVector(FakeProcgen([5, 7]), 2, args.gamma, scale_rewards=True)
+    envs.reset()
+    module.save_checkpoint(tmp_path / "checkpoint.pt", agent, module.make_optimizer(agent, args), envs, args, 16, 1)
+    with pytest.raises(module.UsageError) as error:
+        module.main(module.parse_args(["--resume", str(tmp_path), "--no-spectral-norm"]))
+    assert str(error.value) == (
+        f"--resume {tmp_path}: the saved network does not match these arguments "
+        "(changed: --spectral-norm False (the run's: True))"
+    )
