@@ -39,6 +39,13 @@ def test_defaults_are_the_table_3_a3c_column():
     assert not hasattr(args, "dropout_rate") and not hasattr(args, "spectral_norm")
 
 
+def test_only_the_gymnasium_a3c_scripts_leave_compile_off():
+    """README, "When --compile pays on a CPU": A3C's 5-step updates run no faster compiled there."""
+    defaults = {path.stem: load_script(path.stem).Args(progress=False).compile for path in ROOT.glob("*_*.py")}
+    assert {name for name, compiled in defaults.items() if not compiled} == {"a3c_continuous", "a3c_discrete"}
+    assert len(defaults) == 16
+
+
 def test_loss_is_the_plain_policy_gradient_on_a_hand_made_batch():
     logprob = torch.tensor([-1.0, -2.0, -0.5, -3.0], requires_grad=True)
     entropy = torch.tensor([1.0, 1.0, 2.0, 2.0])
