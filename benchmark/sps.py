@@ -33,6 +33,11 @@ the script computes its own SPS value.  A run therefore needs at least two
 logged iterations; give it a larger
 `--total-timesteps` if it has fewer.  Children get `--threads` BLAS/OpenMP
 threads (default 1).
+
+The table also gives each command's start-up, its wall time less its steps at
+its SPS (interpreter, imports, envs, compilation), and from the two the budget
+at which a command takes less wall time than the first one, where each takes
+start-up + steps / SPS: `--compile` against `--no-compile`, say.
 """
 
 from __future__ import annotations
