@@ -946,7 +946,7 @@ class Progress:
         self.returns.append(episodic_return)
 
     def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
-        """The end of an iteration, shown if show; returns the SPS so far if shown (None after the first iteration)."""
+        """The end of an iteration, shown if show; returns the SPS so far if shown (None at the first one)."""
         if self.start is None:
             self.start = (time.time(), global_step)
         if not show:
@@ -1084,8 +1084,7 @@ def evaluate(policy: Policy, args: Args, run_name: str, global_step: int) -> lis
 def save_and_evaluate(
     agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
 ) -> None:
-    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
-    that says where everything went."""
+    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
     if args.save_model:
         torch.save(
             {

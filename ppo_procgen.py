@@ -952,7 +952,7 @@ class Progress:
         self.returns.append(episodic_return)
 
     def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
-        """The end of an iteration, shown if show; returns the SPS so far if shown (None after the first iteration)."""
+        """The end of an iteration, shown if show; returns the SPS so far if shown (None at the first one)."""
         if self.start is None:
             self.start = (time.time(), global_step)
         if not show:

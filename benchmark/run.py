@@ -850,7 +850,7 @@ def main(argv: list[str] | None = None) -> int:
     configs = [None if c.lower() == "none" else require_file(c, "config") for c in args.configs]
     if args.pair and len(scripts) != len(configs):
         raise UsageError(f"--pair needs as many configs as scripts, got {len(configs)} for {len(scripts)}")
-    pairs = zip(scripts, configs) if args.pair else itertools.product(scripts, configs)
+    pairs = list(dict.fromkeys(zip(scripts, configs) if args.pair else itertools.product(scripts, configs)))
     cwd = Path(args.cwd).resolve()
     if cwd.exists() and not cwd.is_dir():
         raise UsageError(f"--cwd is not a directory: {args.cwd}")
@@ -858,7 +858,7 @@ def main(argv: list[str] | None = None) -> int:
     ledger_path, log_dir = runs_dir / LEDGER_NAME, runs_dir / LOG_DIR_NAME
     python = args.python or sys.executable
 
-    grid = build_grid(list(dict.fromkeys(pairs)), args.env_ids, args.seeds, extra)
+    grid = build_grid(pairs, args.env_ids, args.seeds, extra)
     records = read_ledger(ledger_path)
     finished = {run for run in grid if is_finished(records.get(run.key), runs_dir)}
     exported_elsewhere = exported_keys(args.skip_exported) if args.skip_exported else set()
