@@ -76,7 +76,8 @@ def test_two_iterations_write_every_tag(tmp_path, script, env_id, num_envs, extr
     )
     assert "out of date" not in result.stderr and "settotalmass" not in result.stderr + result.stdout
     returns = logged["charts/episodic_return"]
-    # a line per episode with --print-episodes only, as many as were logged
+    # a line per episode with --print-episodes only, as many as were logged (README, "Differences from the
+    # authors' code", every script, printing finished episodes)
     printed = len(returns) if "--print-episodes" in extra else 0
     assert len(returns) > 0 and result.stdout.count("episodic_return=") == printed
     assert all(0 < step <= steps for step, _ in returns)
