@@ -1,18 +1,23 @@
-"""Where the time of one env step of a continuous training script goes: env, policy, GAE, update, the loop.
+"""Where the time of one env step of a training script goes: env, policy, GAE, the update and its parts, the loop.
 
 Usage:
     python benchmark/phases.py --script a3c_continuous.py --env-id Hopper-v4 --total-timesteps 40000
     python benchmark/phases.py --script vsop_continuous.py -- --num-envs 4
+    python benchmark/phases.py --script ppo_discrete.py --env-id CartPole-v1 -- --config configs/classic/ppo.toml
 
-The script (one of the `*_continuous.py` scripts at the repository root, or a
-path to one) is imported and its `main` runs in a temporary folder on the CPU
-with one torch thread and no progress bar, like
+The script (one of the `*_continuous.py` or `*_discrete.py` scripts at the
+repository root, or a path to one) is imported and its `main` runs in a
+temporary folder on the CPU with one torch thread and no progress bar, like
 
     SCRIPT --env-id ENV --total-timesteps N --no-cuda --torch-threads 1 --no-progress [FLAGS AFTER --]
 
 with timers around the functions every script of the family has: the vector
 env's `step`, `Agent.act` (the policy forward of the rollout), `collect_rollout`,
-`values_for_gae`, `gae` and `update`. Counting starts after the first
+`values_for_gae`, `gae` and `update`, and inside the update around the
+minibatch loss (the function `compile_loss` returns: forward, and with
+`--compile` its compiled backward's set-up), `Tensor.backward`, gradient
+clipping (`clip_grad_norm_`) and the optimiser's `step`; the rest of the
+update is shuffling, indexing, the finiteness check and the statistics. Counting starts after the first
 iteration, so start-up and compilation are left out; the loop's own work
 (learning rate, logs, progress, checkpoints) is the wall time of the
 iterations less the phases. Synchronous training only: asynchronous A3C
@@ -31,6 +36,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import torch
+
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -45,6 +52,7 @@ from benchmark.common import (
 )
 
 TIMED = ("collect_rollout", "values_for_gae", "gae", "update")
+UPDATE_PARTS = ("loss", "backward", "gradient clipping", "optimizer step")
 
 
 class Timers:
@@ -84,9 +92,10 @@ class Timers:
 def measure(script: Path, argv: list[str]) -> Timers:
     """Run the script's main with timers (what it prints is dropped); returns the timers."""
     module = import_script(script, f"_phases_{safe_filename(script.stem)}")
-    missing = [name for name in (*TIMED, "make_envs", "Agent", "main", "parse_args") if not hasattr(module, name)]
+    needed = (*TIMED, "make_envs", "Agent", "main", "parse_args", "compile_loss", "make_optimizer")
+    missing = [name for name in needed if not hasattr(module, name)]
     if missing:
-        raise UsageError(f"{script.name} has no {', '.join(missing)}: not a continuous script of this repository")
+        raise UsageError(f"{script.name} has no {', '.join(missing)}: not a Gymnasium script of this repository")
     timers = Timers()
     make_envs = module.make_envs
 
@@ -100,6 +109,15 @@ def measure(script: Path, argv: list[str]) -> Timers:
     for name in ("collect_rollout", "values_for_gae", "gae"):
         setattr(module, name, timers.wrap(name, getattr(module, name)))
     module.update = timers.wrap_update(module.update, lambda batch: batch.rewards.size)
+    compile_loss, make_optimizer = module.compile_loss, module.make_optimizer
+    module.compile_loss = lambda *a, **kw: timers.wrap("loss", compile_loss(*a, **kw))
+
+    def timed_make_optimizer(*args, **kwargs):
+        optimizer = make_optimizer(*args, **kwargs)
+        optimizer.step = timers.wrap("optimizer step", optimizer.step)
+        return optimizer
+
+    module.make_optimizer = timed_make_optimizer
     try:
         args = module.parse_args(argv)
     except SystemExit as e:  # tyro has printed its message
@@ -108,14 +126,21 @@ def measure(script: Path, argv: list[str]) -> Timers:
         raise UsageError("asynchronous A3C (--num-workers > 1) trains in other processes; time it with sps.py")
     cwd = os.getcwd()
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}  # main installs its own
+    # the scripts call these two through torch, so they are timed there for the run's length
+    patched = {(torch.Tensor, "backward"): "backward", (torch.nn.utils, "clip_grad_norm_"): "gradient clipping"}
+    originals = {key: getattr(*key) for key in patched}
     with tempfile.TemporaryDirectory(prefix="phases-") as tmp:
         os.chdir(tmp)
+        for (owner, attr), name in patched.items():
+            setattr(owner, attr, timers.wrap(name, originals[owner, attr]))
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 module.main(args)
         except module.UsageError as e:
             raise UsageError(str(e)) from None
         finally:
+            for (owner, attr), fn in originals.items():
+                setattr(owner, attr, fn)
             os.chdir(cwd)
             for sig, handler in handlers.items():
                 signal.signal(sig, handler)
@@ -125,7 +150,7 @@ def measure(script: Path, argv: list[str]) -> Timers:
 
 
 def table(timers: Timers) -> str:
-    """Microseconds per env step in each phase, as a markdown table."""
+    """Microseconds per env step in each phase, and in each part of the update, as a markdown table."""
     s = timers.seconds
     rows = [
         ("env step (with its wrappers)", s["env step"]),
@@ -135,10 +160,14 @@ def table(timers: Timers) -> str:
         ("GAE", s["gae"]),
         ("update", s["update"]),
     ]
+    parts = [(f"- {name}", s[name]) for name in UPDATE_PARTS]
+    parts.append(
+        ("- rest of the update (shuffling, indexing, checks, statistics)", s["update"] - sum(v for _, v in parts))
+    )
     wall = timers.end - timers.start
-    rows.append(("the loop's own work (learning rate, logs, progress, checkpoints)", wall - sum(v for _, v in rows)))
+    loop = ("the loop's own work (learning rate, logs, progress, checkpoints)", wall - sum(v for _, v in rows))
     lines = ["| phase | us per env step |", "|---|---:|"]
-    lines += [f"| {name} | {1e6 * seconds / timers.steps:.0f} |" for name, seconds in rows]
+    lines += [f"| {name} | {1e6 * seconds / timers.steps:.0f} |" for name, seconds in [*rows, *parts, loop]]
     lines.append(f"| total | {1e6 * wall / timers.steps:.0f} |")
     return "\n".join(lines) + "\n"
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -254,7 +255,7 @@ def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, mo
 def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     from benchmark import phases
 
-    handler = signal.getsignal(signal.SIGINT)
+    handler, backward = signal.getsignal(signal.SIGINT), torch.Tensor.backward
     argv = ["--script", "a3c_continuous.py", "--env-id", "Pendulum-v1", "--total-timesteps", "200"]
     assert phases.main([*argv, "--", "--no-compile"]) == 0
     out = capsys.readouterr().out
@@ -270,11 +271,26 @@ def test_phases_account_for_every_step_after_the_first_iteration(capsys):
         "GAE",
         "update",
     ]
-    assert all(v > 0 for v in micros.values())
+    parts = {name: micros.pop(name) for name in list(micros) if name.startswith("- ")}
+    assert list(parts) == [
+        "- loss",
+        "- backward",
+        "- gradient clipping",
+        "- optimizer step",
+        "- rest of the update (shuffling, indexing, checks, statistics)",
+    ]
+    assert all(v > 0 for v in [*micros.values(), *parts.values()])
+    # the parts add up to the update, the phases to the total, up to rounding
+    assert abs(sum(parts.values()) - micros["update"]) <= len(parts)
     total = micros.pop("total")
-    assert abs(sum(micros.values()) - total) <= len(micros)  # the rows add up to the total, up to rounding
+    assert abs(sum(micros.values()) - total) <= len(micros)
     assert phases.main([*argv, "--", "--num-workers", "2"]) == 2
     assert "asynchronous A3C" in capsys.readouterr().err
     assert phases.main([*argv[:4], "--total-timesteps", "5"]) == 2
     assert "raise --total-timesteps" in capsys.readouterr().err
     assert signal.getsignal(signal.SIGINT) is handler  # the script's own handlers do not outlive the measurement
+    assert torch.Tensor.backward is backward  # nor do the timers around torch's functions
+    # a discrete script, with its Classic Control defaults: 8 envs x 8 steps an iteration
+    flags = ["--script", "ppo_discrete.py", "--env-id", "CartPole-v1", "--total-timesteps", "256"]
+    assert phases.main([*flags, "--", "--no-compile"]) == 0
+    assert capsys.readouterr().out.startswith("ppo_discrete.py on CartPole-v1: 192 env steps after the first iteration")
