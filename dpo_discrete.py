@@ -378,19 +378,38 @@ def minibatch_loss(
     old_values: torch.Tensor,
     args: Args,
 ) -> tuple[torch.Tensor, ...]:
-    """dpo_loss of one minibatch; the part of the update that --compile compiles."""
+    """dpo_loss of one minibatch."""
     logprob, entropy = agent.log_prob_entropy(obs, actions)
     value = agent.get_value(obs)
     return dpo_loss(logprob, old_logprobs, entropy, value, old_values, advantages, returns, args)
 
 
+def loss_and_gradient(agent: Agent, *minibatch, args: Args) -> tuple[torch.Tensor, ...]:
+    """minibatch_loss(agent, *minibatch, args) and its gradient, clipped to a global norm of max_grad_norm and
+    left in the parameters' .grad for the optimiser's step: the part of the update that --compile compiles, the
+    backward pass included (the step is not: torch.optim breaks a compiled graph there). Returns the loss and the
+    rest of what minibatch_loss returns, detached, and the norm of the gradient before clipping."""
+    loss, *stats = minibatch_loss(agent, *minibatch, args)
+    params = list(agent.parameters())
+    for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+        p.grad = None
+    loss.backward()
+    grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+    return loss.detach(), *(stat.detach() for stat in stats), grad_norm
+
+
 def update(
-    agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch,
+    args: Args,
+    iteration: int,
+    gradient_fn=loss_and_gradient,
 ) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
-    With --target-kl, no further epoch starts once the last minibatch's approx_kl exceeds it. loss_fn is
-    minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
+    With --target-kl, no further epoch starts once the last minibatch's approx_kl exceeds it. gradient_fn is
+    loss_and_gradient or its compiled version (compile_gradient). Returns the statistics logged as losses/.
     """
     agent.train()
     device = batch.obs.device
@@ -402,7 +421,6 @@ def update(
     old_logprobs = batch.logprobs.reshape(-1)
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
-    params = list(agent.parameters())
     losses, grad_norms = [], []  # of every minibatch, for check_finite
     clipfracs = []
     for _ in range(args.update_epochs):
@@ -411,13 +429,11 @@ def update(
         shuffled = [t[perm] for t in (obs, actions, old_logprobs, advantages, returns, old_values)]
         for start in range(0, batch_size, minibatch_size):
             minibatch = (t[start : start + minibatch_size] for t in shuffled)
-            loss, pg_loss, v_loss, entropy_loss, old_approx_kl, approx_kl, clipfrac = loss_fn(agent, *minibatch, args)
+            loss, pg_loss, v_loss, entropy_loss, old_approx_kl, approx_kl, clipfrac, grad_norm = gradient_fn(
+                agent, *minibatch, args=args
+            )
             clipfracs.append(clipfrac)
-            for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
-                p.grad = None
-            loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
-            losses.append(loss.detach())
+            losses.append(loss)
             grad_norms.append(grad_norm)
             optimizer.step()
         if args.target_kl is not None and approx_kl > args.target_kl:
@@ -449,10 +465,10 @@ def main(args: Args) -> int:
     obs_dim, act_dim = gym.spaces.flatdim(envs.single_observation_space), gym.spaces.flatdim(envs.single_action_space)
     agent = Agent(obs_dim, act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    loss_fn = compile_loss(args, run.device, run.stop_requested)
+    gradient_fn = compile_gradient(args, run.device, run.stop_requested)
     if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
         return 0
-    run.start(compiled=loss_fn is not minibatch_loss)  # the summary line, logs, signal handlers, progress
+    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signal handlers, progress
 
     next_obs, _ = envs.reset(seed=args.seed + run.iteration)
     with run.guard():  # on divergence, saves the last finite state; closes the envs and the logs
@@ -462,7 +478,7 @@ def main(args: Args) -> int:
                     group["lr"] = run.lr_at(iteration)
             batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, run.device, run.on_episode)
             run.global_step += run.batch_size
-            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+            stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             if run.end_iteration(iteration, stats, batch):  # logs and checkpoints; True on a stop signal
                 return EXIT_STOPPED
     run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
@@ -1325,14 +1341,14 @@ class Run:
         )
 
 
-def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False):
-    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
+    """loss_and_gradient, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
     toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
     headers, which show only when the first call compiles (inductor raises before the compiled code runs).
     stop_requested() says whether a stop signal has come: Ctrl-C reaches the compiler's processes as well (the
     terminal signals the whole process group), and a compilation it ends is no missing toolchain."""
     if not args.compile:
-        return minibatch_loss
+        return loss_and_gradient
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
     if device.type == "cpu" and shutil.which(compiler) is None:
         print(
@@ -1340,18 +1356,19 @@ def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False)
             "(install it, or pass --no-compile)",
             file=sys.stderr,
         )
-        return minibatch_loss
+        return loss_and_gradient
     import torch._inductor.config
 
     # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
-    compiled = torch.compile(minibatch_loss, dynamic=False)
+    torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
+    compiled = torch.compile(loss_and_gradient, dynamic=False)
 
-    def loss_fn(*inputs):
+    def gradient_fn(*inputs, **kwargs):
         nonlocal compiled
         try:
-            return compiled(*inputs)
+            return compiled(*inputs, **kwargs)
         except torch._dynamo.exc.BackendCompilerFailed as e:
             if stop_requested():
                 print(
@@ -1365,10 +1382,10 @@ def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False)
                     "--no-compile)",
                     file=sys.stderr,
                 )
-            compiled = minibatch_loss
-            return minibatch_loss(*inputs)
+            compiled = loss_and_gradient
+            return loss_and_gradient(*inputs, **kwargs)
 
-    return loss_fn
+    return gradient_fn
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:

@@ -402,18 +402,37 @@ def minibatch_loss(
     old_values: torch.Tensor,
     args: Args,
 ) -> tuple[torch.Tensor, ...]:
-    """ppo_loss of one minibatch; the part of the update that --compile compiles."""
+    """ppo_loss of one minibatch."""
     logprob, entropy, value = agent.log_prob_entropy_value(obs, actions)
     return ppo_loss(logprob, old_logprobs, entropy, value, old_values, advantages, returns, args)
 
 
+def loss_and_gradient(agent: Agent, *minibatch, args: Args) -> tuple[torch.Tensor, ...]:
+    """minibatch_loss(agent, *minibatch, args) and its gradient, clipped to a global norm of max_grad_norm and
+    left in the parameters' .grad for the optimiser's step: the part of the update that --compile compiles, the
+    backward pass included (the step is not: torch.optim breaks a compiled graph there). Returns the loss and the
+    rest of what minibatch_loss returns, detached, and the norm of the gradient before clipping."""
+    loss, *stats = minibatch_loss(agent, *minibatch, args)
+    params = list(agent.parameters())
+    for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+        p.grad = None
+    loss.backward()
+    grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+    return loss.detach(), *(stat.detach() for stat in stats), grad_norm
+
+
 def update(
-    agent: Agent, optimizer: torch.optim.Optimizer, batch: Batch, args: Args, iteration: int, loss_fn=minibatch_loss
+    agent: Agent,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch,
+    args: Args,
+    iteration: int,
+    gradient_fn=loss_and_gradient,
 ) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
-    With --target-kl, no further epoch starts once the last minibatch's approx_kl exceeds it. loss_fn is
-    minibatch_loss or its compiled version (compile_loss). Returns the statistics logged as losses/.
+    With --target-kl, no further epoch starts once the last minibatch's approx_kl exceeds it. gradient_fn is
+    loss_and_gradient or its compiled version (compile_gradient). Returns the statistics logged as losses/.
     """
     agent.train()
     device = batch.obs.device
@@ -425,7 +444,6 @@ def update(
     old_logprobs = batch.logprobs.reshape(-1)
     batch_size = obs.shape[0]
     minibatch_size = batch_size // args.num_minibatches
-    params = list(agent.parameters())
     losses, grad_norms = [], []  # of every minibatch, for check_finite
     clipfracs = []
     for _ in range(args.update_epochs):
@@ -434,13 +452,11 @@ def update(
         shuffled = [t[perm] for t in (obs, actions, old_logprobs, advantages, returns, old_values)]
         for start in range(0, batch_size, minibatch_size):
             minibatch = (t[start : start + minibatch_size] for t in shuffled)
-            loss, pg_loss, v_loss, entropy_loss, old_approx_kl, approx_kl, clipfrac = loss_fn(agent, *minibatch, args)
+            loss, pg_loss, v_loss, entropy_loss, old_approx_kl, approx_kl, clipfrac, grad_norm = gradient_fn(
+                agent, *minibatch, args=args
+            )
             clipfracs.append(clipfrac)
-            for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
-                p.grad = None
-            loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
-            losses.append(loss.detach())
+            losses.append(loss)
             grad_norms.append(grad_norm)
             optimizer.step()
         if args.target_kl is not None and approx_kl > args.target_kl:
@@ -473,10 +489,10 @@ def main(args: Args) -> int:
     test_envs = make_envs(args, 0, args.seed + 10_000 + run.iteration) if args.test_envs else None
     agent = Agent(envs.num_actions, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    loss_fn = compile_loss(args, run.device, run.stop_requested)
+    gradient_fn = compile_gradient(args, run.device, run.stop_requested)
     if not run.resume(agent, optimizer, envs, test_envs):  # the run had already finished
         return 0
-    run.start(compiled=loss_fn is not minibatch_loss)  # the summary line, logs, signal handlers, progress
+    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signal handlers, progress
 
     envs.reset()
     if test_envs is not None:
@@ -487,7 +503,7 @@ def main(args: Args) -> int:
                 optimizer.param_groups[0]["lr"] = run.lr_at(iteration)
             batch = rollout_and_advantages(agent, envs, test_envs, args, run.device, run.on_episode)
             run.global_step += run.batch_size
-            stats = update(agent, optimizer, batch, args, iteration, loss_fn)
+            stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             if run.end_iteration(iteration, stats, batch):  # logs and checkpoints; True on a stop signal
                 return EXIT_STOPPED
     run.finish()  # model.pt with --save-model
@@ -1193,14 +1209,14 @@ class Run:
         )
 
 
-def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False):
-    """minibatch_loss, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
+def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
+    """loss_and_gradient, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
     toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
     headers, which show only when the first call compiles (inductor raises before the compiled code runs).
     stop_requested() says whether a stop signal has come: Ctrl-C reaches the compiler's processes as well (the
     terminal signals the whole process group), and a compilation it ends is no missing toolchain."""
     if not args.compile:
-        return minibatch_loss
+        return loss_and_gradient
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
     if device.type == "cpu" and shutil.which(compiler) is None:
         print(
@@ -1208,18 +1224,19 @@ def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False)
             "(install it, or pass --no-compile)",
             file=sys.stderr,
         )
-        return minibatch_loss
+        return loss_and_gradient
     import torch._inductor.config
 
     # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
-    compiled = torch.compile(minibatch_loss, dynamic=False)
+    torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
+    compiled = torch.compile(loss_and_gradient, dynamic=False)
 
-    def loss_fn(*inputs):
+    def gradient_fn(*inputs, **kwargs):
         nonlocal compiled
         try:
-            return compiled(*inputs)
+            return compiled(*inputs, **kwargs)
         except torch._dynamo.exc.BackendCompilerFailed as e:
             if stop_requested():
                 print(
@@ -1233,10 +1250,10 @@ def compile_loss(args: Args, device: torch.device, stop_requested=lambda: False)
                     "--no-compile)",
                     file=sys.stderr,
                 )
-            compiled = minibatch_loss
-            return minibatch_loss(*inputs)
+            compiled = loss_and_gradient
+            return loss_and_gradient(*inputs, **kwargs)
 
-    return loss_fn
+    return gradient_fn
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:

@@ -298,7 +298,7 @@ def flat(tensors) -> torch.Tensor:
     return torch.cat([t.detach().reshape(-1).double().cpu() for t in tensors])
 
 
-def one_update(script: Script, agent, batch, args, device, loss_fn=None, routed=True, reference=False) -> dict:
+def one_update(script: Script, agent, batch, args, device, gradient_fn=None, routed=True, reference=False) -> dict:
     """Run module.update on copies of agent and batch on device (the CPU reference if reference); returns its
     losses, last gradients, parameters and the names of tensors found off the device."""
     module, move = script.module, to_reference if reference else to_device
@@ -307,7 +307,7 @@ def one_update(script: Script, agent, batch, args, device, loss_fn=None, routed=
     batch = batch_to(batch, device, move)
     torch.manual_seed(7)
     with draws_on_the_cpu(module) if routed else contextlib.nullcontext():
-        stats = module.update(agent, optimizer, batch, args, 1, loss_fn or module.minibatch_loss)
+        stats = module.update(agent, optimizer, batch, args, 1, gradient_fn or module.loss_and_gradient)
     # a step count may live on the CPU (torch keeps it there for optimisers that are not fused)
     state = {f"optimizer.{i}.{k}": v for i, s in optimizer.state.items() for k, v in s.items() if k != "step"}
     named = {**dict(agent.named_parameters()), **dict(agent.named_buffers()), **state}
@@ -398,14 +398,14 @@ def check_compile(script: Script, device: torch.device) -> dict:
     agent, batch = reference_state(script, args)
     initial = {name: p.detach().clone() for name, p in agent.named_parameters()}
     compiled_args = dataclasses.replace(args, compile=True)
-    loss_fn = script.module.compile_loss(compiled_args, device)
-    if loss_fn is script.module.minibatch_loss:
+    gradient_fn = script.module.compile_gradient(compiled_args, device)
+    if gradient_fn is script.module.loss_and_gradient:
         return {"ok": False, "detail": "torch.compile is not used on this machine (no C++ compiler)", "measured": {}}
     stderr = io.StringIO()
     with backend_flags(tf32=False):
         eager = one_update(script, agent, batch, args, device, routed=False)
         with contextlib.redirect_stderr(stderr):
-            compiled = one_update(script, agent, batch, compiled_args, device, loss_fn, routed=False)
+            compiled = one_update(script, agent, batch, compiled_args, device, gradient_fn, routed=False)
     if "torch.compile failed" in stderr.getvalue():
         return {"ok": False, "detail": stderr.getvalue().strip().splitlines()[-1], "measured": {}}
     measured = differences(compiled, eager, initial)

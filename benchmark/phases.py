@@ -13,11 +13,11 @@ temporary folder on the CPU with one torch thread and no progress bar, like
 
 with timers around the functions every script of the family has: the vector
 env's `step`, `Agent.act` (the policy forward of the rollout), `collect_rollout`,
-`values_for_gae`, `gae` and `update`, and inside the update around the
-minibatch loss (the function `compile_loss` returns: forward, and with
-`--compile` its compiled backward's set-up), `Tensor.backward`, gradient
-clipping (`clip_grad_norm_`) and the optimiser's `step`; the rest of the
-update is shuffling, indexing, the finiteness check and the statistics. Counting starts after the first
+`values_for_gae`, `gae` and `update`, and inside the update around each
+minibatch's loss and gradient (the function `compile_gradient` returns:
+forward, backward and clipping, compiled as one with `--compile`) and the
+optimiser's `step`; the rest of the update is shuffling, indexing, the
+finiteness check and the statistics. Counting starts after the first
 iteration, so start-up and compilation are left out; the loop's own work
 (learning rate, logs, progress, checkpoints) is the wall time of the
 iterations less the phases. Synchronous training only: asynchronous A3C
@@ -36,8 +36,6 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import torch
-
 if __package__ in (None, ""):  # run as a file: make the `benchmark` package importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -52,7 +50,7 @@ from benchmark.common import (
 )
 
 TIMED = ("collect_rollout", "values_for_gae", "gae", "update")
-UPDATE_PARTS = ("loss", "backward", "gradient clipping", "optimizer step")
+UPDATE_PARTS = ("loss and gradient (forward, backward, clipping)", "optimizer step")
 
 
 class Timers:
@@ -92,7 +90,7 @@ class Timers:
 def measure(script: Path, argv: list[str]) -> Timers:
     """Run the script's main with timers (what it prints is dropped); returns the timers."""
     module = import_script(script, f"_phases_{safe_filename(script.stem)}")
-    needed = (*TIMED, "make_envs", "Agent", "main", "parse_args", "compile_loss", "make_optimizer")
+    needed = (*TIMED, "make_envs", "Agent", "main", "parse_args", "compile_gradient", "make_optimizer")
     missing = [name for name in needed if not hasattr(module, name)]
     if missing:
         raise UsageError(f"{script.name} has no {', '.join(missing)}: not a Gymnasium script of this repository")
@@ -109,8 +107,8 @@ def measure(script: Path, argv: list[str]) -> Timers:
     for name in ("collect_rollout", "values_for_gae", "gae"):
         setattr(module, name, timers.wrap(name, getattr(module, name)))
     module.update = timers.wrap_update(module.update, lambda batch: batch.rewards.size)
-    compile_loss, make_optimizer = module.compile_loss, module.make_optimizer
-    module.compile_loss = lambda *a, **kw: timers.wrap("loss", compile_loss(*a, **kw))
+    compile_gradient, make_optimizer = module.compile_gradient, module.make_optimizer
+    module.compile_gradient = lambda *a, **kw: timers.wrap(UPDATE_PARTS[0], compile_gradient(*a, **kw))
 
     def timed_make_optimizer(*args, **kwargs):
         optimizer = make_optimizer(*args, **kwargs)
@@ -126,21 +124,14 @@ def measure(script: Path, argv: list[str]) -> Timers:
         raise UsageError("asynchronous A3C (--num-workers > 1) trains in other processes; time it with sps.py")
     cwd = os.getcwd()
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}  # main installs its own
-    # the scripts call these two through torch, so they are timed there for the run's length
-    patched = {(torch.Tensor, "backward"): "backward", (torch.nn.utils, "clip_grad_norm_"): "gradient clipping"}
-    originals = {key: getattr(*key) for key in patched}
     with tempfile.TemporaryDirectory(prefix="phases-") as tmp:
         os.chdir(tmp)
-        for (owner, attr), name in patched.items():
-            setattr(owner, attr, timers.wrap(name, originals[owner, attr]))
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 module.main(args)
         except module.UsageError as e:
             raise UsageError(str(e)) from None
         finally:
-            for (owner, attr), fn in originals.items():
-                setattr(owner, attr, fn)
             os.chdir(cwd)
             for sig, handler in handlers.items():
                 signal.signal(sig, handler)

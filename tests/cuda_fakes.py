@@ -147,8 +147,8 @@ def check_a_non_finite_loss_raises_diverged(module) -> None:
     agent, optimizer, args, batch = tiny_setup(module, 4)
     calls = []
 
-    def loss_nan_at_the_third_call(*inputs):
-        outputs = module.minibatch_loss(*inputs)
+    def loss_nan_at_the_third_call(*inputs, **kwargs):
+        outputs = module.loss_and_gradient(*inputs, **kwargs)
         calls.append(True)
         return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
 

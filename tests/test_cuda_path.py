@@ -140,11 +140,11 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
     monkeypatch.setattr(torch._inductor.config, "fx_graph_cache", False)
     torch._dynamo.reset()  # nothing compiled before in this process is reused
     args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
-    loss_fn = vsop.compile_loss(args, torch.device("cpu"))
-    assert loss_fn is not vsop.minibatch_loss and compile_warnings(capsys) == []
+    gradient_fn = vsop.compile_gradient(args, torch.device("cpu"))
+    assert gradient_fn is not vsop.loss_and_gradient and compile_warnings(capsys) == []
 
     agent, *minibatch = vsop_minibatch(args)
-    first = loss_fn(agent, *minibatch, args)
+    first = gradient_fn(agent, *minibatch, args=args)
     (warning,) = compile_warnings(capsys)
     assert warning.startswith("warning: torch.compile failed (") and "InvalidCxxCompiler" in warning
     assert warning.endswith(
@@ -152,10 +152,10 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
         "a C++ compiler on the CPU; or pass --no-compile)"
     )
     eager_agent, *eager_minibatch = vsop_minibatch(args)
-    eager = vsop.minibatch_loss(eager_agent, *eager_minibatch, args)
+    eager = vsop.loss_and_gradient(eager_agent, *eager_minibatch, args=args)
     assert all(torch.equal(a, b) for a, b in zip(first, eager))  # the same call, uncompiled
-    first[0].backward()
-    loss_fn(agent, *minibatch, args)
+    assert all(torch.equal(p.grad, q.grad) for p, q in zip(agent.parameters(), eager_agent.parameters()))
+    gradient_fn(agent, *minibatch, args=args)
     assert compile_warnings(capsys) == []  # warned once; no second attempt
     torch._dynamo.reset()
 
@@ -165,7 +165,7 @@ def test_a_compilation_that_the_stop_signal_ended_is_a_note_not_a_toolchain_warn
     whole process group) and fails the compiled call: the run says so, not that a compiler is missing, and the
     call runs uncompiled either way."""
 
-    def failing_call(*_):
+    def failing_call(*_, **__):
         error = torch._dynamo.exc.BackendCompilerFailed.__new__(torch._dynamo.exc.BackendCompilerFailed)
         Exception.__init__(error, "CppCompileError: C++ compile error")
         raise error
@@ -176,13 +176,13 @@ def test_a_compilation_that_the_stop_signal_ended_is_a_note_not_a_toolchain_warn
         (True, "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"),
         (False, "warning: torch.compile failed (CppCompileError: C++ compile error); running uncompiled"),
     ]:
-        loss_fn = vsop.compile_loss(args, torch.device("cpu"), lambda stopping=stopping: stopping)
+        gradient_fn = vsop.compile_gradient(args, torch.device("cpu"), lambda stopping=stopping: stopping)
         agent, *minibatch = vsop_minibatch(args)
-        first = loss_fn(agent, *minibatch, args)
+        first = gradient_fn(agent, *minibatch, args=args)
         (line,) = compile_warnings(capsys)
         assert line.startswith(expected)
         eager_agent, *eager_minibatch = vsop_minibatch(args)
-        eager = vsop.minibatch_loss(eager_agent, *eager_minibatch, args)
+        eager = vsop.loss_and_gradient(eager_agent, *eager_minibatch, args=args)
         assert all(torch.equal(a, b) for a, b in zip(first, eager))
 
 

@@ -127,9 +127,9 @@ def small_batch(script, args):
 def test_target_kl_stops_the_epochs(script):
     calls = []
 
-    def counting_loss(*a):
+    def counting_loss(*a, **kw):
         calls.append(1)
-        return script.minibatch_loss(*a)
+        return script.loss_and_gradient(*a, **kw)
 
     args = make_args(script, env_id="tests.envs:Counting-v0", num_steps=16, num_minibatches=2, update_epochs=5)
     for target_kl, expected_calls in ((None, 10), (1e-12, 2)):

@@ -104,7 +104,7 @@ def test_monte_carlo_all_actions_objective_converges_to_the_quadrature():
         obs = torch.zeros(4, 1)
         uniform, weights = rmpg.all_actions_weights(agent, obs, *bounds, args)
         assert uniform.shape == (4, samples, 1) and (uniform >= low).all() and (uniform <= high).all()
-        loss, pg_loss, _ = rmpg.minibatch_loss(agent, obs, uniform, weights, args, "actor")
+        loss, pg_loss, _ = rmpg.minibatch_loss(agent, "actor", obs, uniform, weights, args)
         assert loss.item() == pg_loss.item()  # no entropy bonus by default
         terms = weights * rmpg.gaussian_log_prob(uniform, torch.tensor(mu), torch.tensor(math.log(sigma))).exp()
         # one set of actions for every state (the states are alike here): the samples of one state are all there is

@@ -469,10 +469,10 @@ def test_dict_observations_are_flattened_flat_boxes_are_left_alone():
 
 def test_compile_without_a_cpp_compiler_warns_and_runs_uncompiled(monkeypatch, capsys):
     cpu = torch.device("cpu")
-    assert vsop.compile_loss(make_args(compile=False), cpu) is vsop.minibatch_loss
+    assert vsop.compile_gradient(make_args(compile=False), cpu) is vsop.loss_and_gradient
     assert capsys.readouterr().err == ""
     monkeypatch.setenv("CXX", "no-such-compiler")
-    assert vsop.compile_loss(make_args(), cpu) is vsop.minibatch_loss
+    assert vsop.compile_gradient(make_args(), cpu) is vsop.loss_and_gradient
     assert capsys.readouterr().err == (
         "warning: torch.compile needs the C++ compiler no-such-compiler on the CPU; "
         "running uncompiled (install it, or pass --no-compile)\n"

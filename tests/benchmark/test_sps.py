@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
@@ -255,7 +254,7 @@ def test_random_actions_steps_a_script_s_env_and_sps_reads_it(tmp_path: Path, mo
 def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     from benchmark import phases
 
-    handler, backward = signal.getsignal(signal.SIGINT), torch.Tensor.backward
+    handler = signal.getsignal(signal.SIGINT)
     argv = ["--script", "a3c_continuous.py", "--env-id", "Pendulum-v1", "--total-timesteps", "200"]
     assert phases.main([*argv, "--", "--no-compile"]) == 0
     out = capsys.readouterr().out
@@ -273,9 +272,7 @@ def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     ]
     parts = {name: micros.pop(name) for name in list(micros) if name.startswith("- ")}
     assert list(parts) == [
-        "- loss",
-        "- backward",
-        "- gradient clipping",
+        "- loss and gradient (forward, backward, clipping)",
         "- optimizer step",
         "- rest of the update (shuffling, indexing, checks, statistics)",
     ]
@@ -289,7 +286,6 @@ def test_phases_account_for_every_step_after_the_first_iteration(capsys):
     assert phases.main([*argv[:4], "--total-timesteps", "5"]) == 2
     assert "raise --total-timesteps" in capsys.readouterr().err
     assert signal.getsignal(signal.SIGINT) is handler  # the script's own handlers do not outlive the measurement
-    assert torch.Tensor.backward is backward  # nor do the timers around torch's functions
     # a discrete script, with its Classic Control defaults: 8 envs x 8 steps an iteration
     flags = ["--script", "ppo_discrete.py", "--env-id", "CartPole-v1", "--total-timesteps", "256"]
     assert phases.main([*flags, "--", "--no-compile"]) == 0
