@@ -77,8 +77,8 @@ class Args:
     """use CUDA when it is available"""
     torch_threads: int = 1
     """CPU threads for torch; one is fastest for these small networks"""
-    compile: bool = False
-    """compile the loss and its gradient with torch.compile (off: A3C's 5-step updates run no faster so on a CPU)"""
+    compile: bool = True
+    """compile the loss and its gradient with torch.compile (10 to 30 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"

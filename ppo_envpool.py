@@ -69,7 +69,7 @@ class Args:
     env_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, one per core)")] = 0
     """EnvPool's worker threads; 0: one per core"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (5 to 25 s at the start; README: when it pays on a CPU)"""
+    """compile the loss and its gradient with torch.compile (10 to 30 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"

@@ -74,7 +74,7 @@ class Args:
     torch_threads: int = 1
     """CPU threads for torch; one is fastest for these small networks"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (5 to 25 s at the start; README: when it pays on a CPU)"""
+    """compile the loss and its gradient with torch.compile (10 to 30 s at the start; README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"

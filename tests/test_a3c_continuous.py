@@ -39,11 +39,10 @@ def test_defaults_are_the_table_3_a3c_column():
     assert not hasattr(args, "dropout_rate") and not hasattr(args, "spectral_norm")
 
 
-def test_only_the_gymnasium_a3c_scripts_leave_compile_off():
-    """README, "When --compile pays on a CPU": A3C's 5-step updates run no faster compiled there."""
+def test_every_script_compiles_by_default():
+    """README, "When --compile pays on a CPU": compiled, even A3C's 5-step updates run faster there."""
     defaults = {path.stem: load_script(path.stem).Args(progress=False).compile for path in ROOT.glob("*_*.py")}
-    assert {name for name, compiled in defaults.items() if not compiled} == {"a3c_continuous", "a3c_discrete"}
-    assert len(defaults) == 16
+    assert len(defaults) == 16 and all(defaults.values()), defaults
 
 
 def test_loss_is_the_plain_policy_gradient_on_a_hand_made_batch():
