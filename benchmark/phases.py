@@ -112,7 +112,7 @@ def measure(script: Path, argv: list[str]) -> Timers:
 
     def timed_make_optimizer(*args, **kwargs):
         optimizer = make_optimizer(*args, **kwargs)
-        optimizer.step = timers.wrap("optimizer step", optimizer.step)
+        optimizer.step = timers.wrap(UPDATE_PARTS[1], optimizer.step)
         return optimizer
 
     module.make_optimizer = timed_make_optimizer
