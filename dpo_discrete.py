@@ -558,10 +558,8 @@ PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", 
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
-
-    A new run with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes.
-    """
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. A new run
+    with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes."""
     args = tyro.cli(Args, args=argv)
     defaults = Args()
     if args.resume is not None:
@@ -619,6 +617,8 @@ def validate_args(args: Args) -> None:
         )
     if args.eval_only and args.resume is None:
         raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
+    if args.eval_only and not args.eval_episodes:
+        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
@@ -635,12 +635,9 @@ def require(args: Args, names: str, ok, what: str) -> None:
 
 
 def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
-    """A thunk building one env; the wrappers live inside each env so that every env keeps its own statistics.
-
-    Episode statistics sit beneath the normalisation, so logged returns are the environment's raw returns.
-    Evaluation envs record every evaluation episode (training envs: env 0, at gymnasium's capped-cubic
-    schedule) and do not scale rewards.
-    """
+    """A thunk building one env, with its own normalisation statistics. Episode statistics sit beneath the
+    normalisation: logged returns are raw. Evaluation envs record every episode (training: env 0, at gymnasium's
+    capped-cubic schedule) and do not scale rewards."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:
@@ -768,14 +765,6 @@ def quiet_library_notices() -> None:
     mujoco.set_mju_user_warning(on_warning)
 
 
-def warn_if_software_rendering() -> None:
-    if not torch.cuda.is_available():
-        print(
-            "warning: without a GPU, MuJoCo renders in software (about 0.1 s a frame); videos slow the run down",
-            file=sys.stderr,
-        )
-
-
 def check_rendering(env_id: str) -> None:
     """Render one frame now, so that a missing renderer is an error before training, not after it."""
     if importlib.util.find_spec("moviepy") is None:
@@ -820,30 +809,30 @@ def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
 def save_checkpoint(
     path: Path,
     agent: Agent,
-    optimizer: torch.optim.Optimizer,
+    optimizer: torch.optim.Optimizer | None,
     env_stats: dict,
     args: Args,
     global_step: int,
-    iteration: int,
+    iteration: int = 0,
 ) -> None:
     """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
-    statistics of every env (env_statistics)."""
+    statistics of every env (env_statistics). With optimizer=None, a model.pt: the policy alone, to evaluate."""
     state = {
         "script": SCRIPT,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
-        "optimizer": optimizer.state_dict(),
         "env_statistics": env_stats,
-        "rng": {
+        "global_step": global_step,
+    }
+    if optimizer is not None:
+        state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
+        state["rng"] = {
             "python": random.getstate(),
             "numpy": np.random.get_state(),
             "torch": torch.get_rng_state(),
             # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
             "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
-        },
-        "global_step": global_step,
-        "iteration": iteration,
-    }
+        }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -865,10 +854,9 @@ def restore_checkpoint(
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
-    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
-    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
-    of its first iteration."""
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
+    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's).
+    Earlier versions saved one state per visible GPU, of which the run used the first."""
     saved = rng["cuda"]
     if isinstance(saved, list):
         saved = saved[0] if saved else None
@@ -933,11 +921,8 @@ def new_video_dir(run_name: str, kind: str, global_step: int) -> str:
 
 
 class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
-
-    A second signal a second or more later stops at once; one sooner is the same request delivered twice
-    (a launcher such as `uv run` forwards the signal that the process group already received).
-    """
+    """SIGINT and SIGTERM ask the run to stop at the end of the iteration; a second signal a second or more later
+    stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
         self.requested_at, self.checkpoint_path = None, checkpoint_path
@@ -1045,11 +1030,8 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
-    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
-
-    A resumed run continues the line from the learning rate of its last iteration, so a larger
-    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
-    """
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration. A
+    resumed run continues the line from its last learning rate: a larger --total-timesteps stretches the rest."""
     start_iteration, start_lr = 1, args.learning_rate
     if checkpoint is not None and checkpoint["iteration"] > 0:
         start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
@@ -1072,12 +1054,9 @@ def explained_variance(batch: Batch) -> float:
 
 
 class Policy:
-    """A trained policy, for use in Python: numpy observations in (one, or a batch), numpy actions out.
-
-    Acts as the evaluation does: observations normalised with the run's statistics, frozen, and the network
-    in eval mode (no dropout); deterministic=True takes the most probable action, False samples one.
-    load_policy reads one from a run.
-    """
+    """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
+    batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
+    frozen, no dropout; deterministic=True takes the most probable action, False samples one."""
 
     def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
         self.agent, self.device = agent.eval(), device
@@ -1106,10 +1085,10 @@ def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
     return Policy(agent, args, state["env_statistics"], torch.device(device))
 
 
-def evaluate(policy: Policy, args: Args, run_name: str, global_step: int) -> list[float]:
+def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> list[float]:
     """Returns of eval_episodes deterministic episodes of policy, on an env of raw observations (the policy
-    normalises them)."""
-    video_dir = new_video_dir(run_name, "eval", global_step) if args.capture_video else None
+    normalises them), logged to run_dir at global_step and summed up in a line."""
+    video_dir = new_video_dir(run_dir.name, "eval", global_step) if args.capture_video else None
     envs = make_envs(dataclasses.replace(args, async_envs=False, norm_obs=False), 1, video_dir, evaluation=True)
     returns = []
     obs, _ = envs.reset(seed=args.seed + 10_000)
@@ -1120,33 +1099,6 @@ def evaluate(policy: Policy, args: Args, run_name: str, global_step: int) -> lis
     envs.close()
     if video_dir is not None:
         print(f"videos of the evaluation episodes saved to {video_dir}/")
-    return returns
-
-
-def save_and_evaluate(
-    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
-) -> None:
-    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
-    if args.save_model:
-        torch.save(
-            {
-                "script": SCRIPT,
-                "args": dataclasses.asdict(args),
-                "agent": agent.state_dict(),
-                "env_statistics": env_stats,
-                "global_step": global_step,
-            },
-            run_dir / "model.pt",
-        )
-        print(f"model saved to {run_dir / 'model.pt'}")
-    if args.eval_episodes:
-        run_evaluation(Policy(agent, args, env_stats, device), args, run_name, run_dir, global_step)
-
-
-def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, global_step: int) -> None:
-    if not args.eval_episodes:
-        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
-    returns = evaluate(policy, args, run_name, global_step)
     # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
     with SummaryWriter(str(run_dir)) as writer:
         for episodic_return in returns:
@@ -1155,6 +1107,7 @@ def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, glo
         f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
         f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
     )
+    return returns
 
 
 # ---------------------------------------------------------------- the run
@@ -1187,7 +1140,8 @@ class Run:
         self.train_video_dir = None  # where training env 0 records (gymnasium's capped-cubic schedule)
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
-            warn_if_software_rendering()
+            if not torch.cuda.is_available():
+                print("warning: without a GPU, MuJoCo renders in software (about 0.1 s a frame)", file=sys.stderr)
             if not args.eval_only:
                 self.train_video_dir = new_video_dir(self.dir.name, "train", self.global_step)
 
@@ -1203,26 +1157,23 @@ class Run:
                 raise UsageError(
                     f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
                 )
-            try:
-                restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-            except (RuntimeError, ValueError):
-                raise UsageError(
-                    f"--resume {args.resume}: the saved network does not match these arguments "
-                    f"({network_mismatch(args, checkpoint['args'])})"
-                ) from None
-        except UsageError:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+        except (UsageError, RuntimeError, ValueError) as e:  # RuntimeError, ValueError: from load_state_dict
             envs.close()
-            raise
+            if isinstance(e, UsageError):
+                raise
+            mismatch = network_mismatch(args, checkpoint["args"])
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
+            ) from None
+        done = args.eval_only or self.iteration >= self.num_iterations
+        if done:
+            envs.close()
         if args.eval_only:
-            envs.close()
-            policy = Policy(agent, args, checkpoint["env_statistics"], self.device)
-            run_evaluation(policy, args, self.dir.name, self.dir, self.global_step)
-            return False
-        if self.iteration >= self.num_iterations:
-            envs.close()
+            evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
+        elif done:
             print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-            return False
-        return True
+        return not done
 
     def start(self, compiled: bool) -> None:
         """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
@@ -1330,23 +1281,23 @@ class Run:
     def finish(self) -> None:
         """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
         that says where everything went."""
-        save_and_evaluate(self.agent, self.args, self.dir.name, self.dir, self.env_stats, self.device, self.global_step)
+        args, step = self.args, self.global_step
+        if args.save_model:
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
+            print(f"model saved to {self.dir / 'model.pt'}")
+        if args.eval_episodes:
+            evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
         # the last line: its steps, its mean return, and what it left where
         returns = self.progress.returns
         mean = f"{np.mean(returns):.1f}" if returns else "n/a"
-        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
-        kept += ["model.pt"] * self.args.save_model
-        print(
-            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
-        )
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
+        print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
 
 def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
-    """loss_and_gradient, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
-    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
-    headers, which show only when the first call compiles (inductor raises before the compiled code runs).
-    stop_requested() says whether a stop signal has come: Ctrl-C reaches the compiler's processes as well (the
-    terminal signals the whole process group), and a compilation it ends is no missing toolchain."""
+    """loss_and_gradient, compiled unless --no-compile; uncompiled, with a warning, where the toolchain is
+    missing (a C++ compiler on the CPU, checked here; on CUDA, Triton's C compiler and Python's headers, which
+    fail the first call). stop_requested(): Ctrl-C reaches the compiler's processes too, and is no failure."""
     if not args.compile:
         return loss_and_gradient
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
@@ -1370,31 +1321,24 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
         try:
             return compiled(*inputs, **kwargs)
         except torch._dynamo.exc.BackendCompilerFailed as e:
-            if stop_requested():
-                print(
-                    "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled",
-                    file=sys.stderr,
-                )
-            else:
-                print(
-                    f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
-                    "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass "
-                    "--no-compile)",
-                    file=sys.stderr,
-                )
+            why = str(e).strip().splitlines()[0][:200]
+            print(
+                "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"
+                if stop_requested()
+                else f"warning: torch.compile failed ({why}); running uncompiled (it needs a C compiler and Python's "
+                "headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
             compiled = loss_and_gradient
-            return loss_and_gradient(*inputs, **kwargs)
+            return compiled(*inputs, **kwargs)
 
     return gradient_fn
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
     """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-
-    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
-    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
-    whose parameters it found finite.
-    """
+    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU; the run then
+    restores the last state it found finite."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])

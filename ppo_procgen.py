@@ -583,10 +583,8 @@ PER_INVOCATION = ("config", "resume", "progress", "print_episodes")
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
-
-    A new run with --config takes the file's name as its default exp name.
-    """
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. A new run
+    with --config takes the file's name as its default exp name."""
     args = tyro.cli(Args, args=argv)
     defaults = Args()
     if args.resume is not None:
@@ -784,29 +782,30 @@ def set_env_statistics(envs: EnvPoolVector, stats: dict) -> None:
 def save_checkpoint(
     path: Path,
     agent: Agent,
-    optimizer: torch.optim.Optimizer,
-    envs: EnvPoolVector,
+    optimizer: torch.optim.Optimizer | None,
+    env_stats: dict,
     args: Args,
     global_step: int,
-    iteration: int,
+    iteration: int = 0,
 ) -> None:
-    """Write atomically: a run killed while saving keeps its previous checkpoint."""
+    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the reward scaling's
+    statistics (env_statistics). With optimizer=None, a model.pt: the policy alone."""
     state = {
         "script": SCRIPT,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "env_statistics": env_statistics(envs, args),
-        "rng": {
+        "env_statistics": env_stats,
+        "global_step": global_step,
+    }
+    if optimizer is not None:
+        state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
+        state["rng"] = {
             "python": random.getstate(),
             "numpy": np.random.get_state(),
             "torch": torch.get_rng_state(),
             # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
             "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
-        },
-        "global_step": global_step,
-        "iteration": iteration,
-    }
+        }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -826,10 +825,9 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
-    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
-    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
-    of its first iteration."""
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
+    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's).
+    Earlier versions saved one state per visible GPU, of which the run used the first."""
     saved = rng["cuda"]
     if isinstance(saved, list):
         saved = saved[0] if saved else None
@@ -911,11 +909,8 @@ def new_run_name(args: Args) -> str:
 
 
 class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
-
-    A second signal a second or more later stops at once; one sooner is the same request delivered twice
-    (a launcher such as `uv run` forwards the signal that the process group already received).
-    """
+    """SIGINT and SIGTERM ask the run to stop at the end of the iteration; a second signal a second or more later
+    stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
         self.requested_at, self.checkpoint_path = None, checkpoint_path
@@ -1017,11 +1012,8 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
-    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
-
-    A resumed run continues the line from the learning rate of its last iteration, so a larger
-    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
-    """
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration. A
+    resumed run continues the line from its last learning rate: a larger --total-timesteps stretches the rest."""
     start_iteration, start_lr = 1, args.learning_rate
     if checkpoint is not None and checkpoint["iteration"] > 0:
         start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
@@ -1074,16 +1066,15 @@ class Run:
         try:
             if "optimizer" not in checkpoint:
                 raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
-            try:
-                restore_checkpoint(checkpoint, agent, optimizer, envs)
-            except (RuntimeError, ValueError, KeyError):
-                raise UsageError(
-                    f"--resume {args.resume}: the saved network does not match these arguments "
-                    f"({network_mismatch(args, checkpoint['args'])})"
-                ) from None
-        except UsageError:
+            restore_checkpoint(checkpoint, agent, optimizer, envs)
+        except (UsageError, RuntimeError, ValueError, KeyError) as e:  # the last three: from load_state_dict
             close_envs(envs, test_envs)
-            raise
+            if isinstance(e, UsageError):
+                raise
+            mismatch = network_mismatch(args, checkpoint["args"])
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
+            ) from None
         if self.iteration >= self.num_iterations:
             close_envs(envs, test_envs)
             print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
@@ -1155,7 +1146,7 @@ class Run:
             self.writer.add_scalar("charts/SPS", sps, step)
         stopping = self.stop.requested and not last
         if stopping or (args.checkpoint_every and (iteration % args.checkpoint_every == 0 or last)):
-            save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, self.envs, args, step, iteration)
+            self.save_checkpoint(step, iteration)
         if stopping:
             self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
@@ -1164,6 +1155,10 @@ class Run:
             )
         self.last_finite = self.state()
         return stopping
+
+    def save_checkpoint(self, global_step: int, iteration: int) -> None:
+        env_stats = env_statistics(self.envs, self.args)
+        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, self.args, global_step, iteration)
 
     @contextlib.contextmanager
     def guard(self):
@@ -1176,9 +1171,7 @@ class Run:
             agent_state, optimizer_state, global_step, iteration = self.last_finite
             self.agent.load_state_dict(agent_state)
             self.optimizer.load_state_dict(optimizer_state)
-            save_checkpoint(
-                self.checkpoint_path, self.agent, self.optimizer, self.envs, self.args, global_step, iteration
-            )
+            self.save_checkpoint(global_step, iteration)
             raise Diverged(f"{e}; the last finite state is saved to {self.checkpoint_path}") from None
         finally:
             self.progress.close()
@@ -1187,34 +1180,21 @@ class Run:
 
     def finish(self) -> None:
         """The end of a finished run: model.pt with --save-model, and a line that says where everything went."""
-        if self.args.save_model:
-            torch.save(
-                {
-                    "script": SCRIPT,
-                    "args": dataclasses.asdict(self.args),
-                    "agent": self.agent.state_dict(),
-                    "env_statistics": self.env_stats,
-                    "global_step": self.global_step,
-                },
-                self.dir / "model.pt",
-            )
+        args, step = self.args, self.global_step
+        if args.save_model:
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
             print(f"model saved to {self.dir / 'model.pt'}")
         # the last line: its steps, its mean return, and what it left where
         returns = self.progress.returns
         mean = f"{np.mean(returns):.1f}" if returns else "n/a"
-        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
-        kept += ["model.pt"] * self.args.save_model
-        print(
-            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
-        )
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
+        print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
 
 def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
-    """loss_and_gradient, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
-    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
-    headers, which show only when the first call compiles (inductor raises before the compiled code runs).
-    stop_requested() says whether a stop signal has come: Ctrl-C reaches the compiler's processes as well (the
-    terminal signals the whole process group), and a compilation it ends is no missing toolchain."""
+    """loss_and_gradient, compiled unless --no-compile; uncompiled, with a warning, where the toolchain is
+    missing (a C++ compiler on the CPU, checked here; on CUDA, Triton's C compiler and Python's headers, which
+    fail the first call). stop_requested(): Ctrl-C reaches the compiler's processes too, and is no failure."""
     if not args.compile:
         return loss_and_gradient
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
@@ -1238,31 +1218,24 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
         try:
             return compiled(*inputs, **kwargs)
         except torch._dynamo.exc.BackendCompilerFailed as e:
-            if stop_requested():
-                print(
-                    "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled",
-                    file=sys.stderr,
-                )
-            else:
-                print(
-                    f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
-                    "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass "
-                    "--no-compile)",
-                    file=sys.stderr,
-                )
+            why = str(e).strip().splitlines()[0][:200]
+            print(
+                "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"
+                if stop_requested()
+                else f"warning: torch.compile failed ({why}); running uncompiled (it needs a C compiler and Python's "
+                "headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
             compiled = loss_and_gradient
-            return loss_and_gradient(*inputs, **kwargs)
+            return compiled(*inputs, **kwargs)
 
     return gradient_fn
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
     """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-
-    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
-    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
-    whose parameters it found finite.
-    """
+    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU; the run then
+    restores the last state it found finite."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])

@@ -658,10 +658,8 @@ PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", 
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults.
-
-    A new run with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes.
-    """
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. A new run
+    with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes."""
     args = tyro.cli(Args, args=argv)
     defaults = Args()
     if args.resume is not None:
@@ -714,6 +712,8 @@ def validate_args(args: Args) -> None:
         )
     if args.eval_only and args.resume is None:
         raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
+    if args.eval_only and not args.eval_episodes:
+        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
@@ -925,30 +925,30 @@ def set_env_statistics(envs: EnvPoolVector, stats: dict) -> None:
 def save_checkpoint(
     path: Path,
     agent: Agent,
-    optimizer: torch.optim.Optimizer,
+    optimizer: torch.optim.Optimizer | None,
     env_stats: dict,
     args: Args,
     global_step: int,
-    iteration: int,
+    iteration: int = 0,
 ) -> None:
     """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
-    statistics over all envs (env_statistics)."""
+    statistics over all envs (env_statistics). With optimizer=None, a model.pt: the policy alone."""
     state = {
         "script": SCRIPT,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
-        "optimizer": optimizer.state_dict(),
         "env_statistics": env_stats,
-        "rng": {
+        "global_step": global_step,
+    }
+    if optimizer is not None:
+        state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
+        state["rng"] = {
             "python": random.getstate(),
             "numpy": np.random.get_state(),
             "torch": torch.get_rng_state(),
             # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
             "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
-        },
-        "global_step": global_step,
-        "iteration": iteration,
-    }
+        }
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -968,10 +968,9 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
 
 
 def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state where it has one
-    (earlier versions saved one per visible GPU, of which the run used the first), else, for a checkpoint
-    saved on the CPU, to a seed drawn from its CPU state, where the run's seed would replay the CUDA stream
-    of its first iteration."""
+    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
+    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's).
+    Earlier versions saved one state per visible GPU, of which the run used the first."""
     saved = rng["cuda"]
     if isinstance(saved, list):
         saved = saved[0] if saved else None
@@ -1027,11 +1026,8 @@ def new_run_name(args: Args) -> str:
 
 
 class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the next safe point, the end of an iteration.
-
-    A second signal a second or more later stops at once; one sooner is the same request delivered twice
-    (a launcher such as `uv run` forwards the signal that the process group already received).
-    """
+    """SIGINT and SIGTERM ask the run to stop at the end of the iteration; a second signal a second or more later
+    stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
         self.requested_at, self.checkpoint_path = None, checkpoint_path
@@ -1139,11 +1135,8 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
-    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration.
-
-    A resumed run continues the line from the learning rate of its last iteration, so a larger
-    --total-timesteps stretches the rest of the schedule without a jump, and the same one leaves it as it was.
-    """
+    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration. A
+    resumed run continues the line from its last learning rate: a larger --total-timesteps stretches the rest."""
     start_iteration, start_lr = 1, args.learning_rate
     if checkpoint is not None and checkpoint["iteration"] > 0:
         start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
@@ -1166,12 +1159,9 @@ def explained_variance(batch: Batch) -> float:
 
 
 class Policy:
-    """A trained policy, for use in Python: numpy observations in (one, or a batch), numpy actions out.
-
-    Acts as the evaluation does: observations normalised with the run's statistics, frozen, and the network
-    in eval mode (no dropout); deterministic=True takes the Gaussian mean, False samples around it. Actions are
-    clipped to the env's action box. load_policy reads one from a run.
-    """
+    """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
+    batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
+    frozen, no dropout; deterministic=True takes the Gaussian mean, False samples around it; clipped actions."""
 
     def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
         self.agent, self.device = agent.eval(), device
@@ -1204,9 +1194,10 @@ def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
     return Policy(agent, args, state["env_statistics"], torch.device(device))
 
 
-def evaluate(policy: Policy, args: Args) -> list[float]:
+def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> list[float]:
     """Returns of eval_episodes deterministic episodes of policy: the first episode of each of eval_episodes
-    envs, stepped together, on raw observations (the policy normalises them)."""
+    envs, stepped together, on raw observations (the policy normalises them); logged to run_dir at global_step
+    and summed up in a line."""
     env = make_pool(args.env_id, args.eval_episodes, args.seed + 10_000, args.env_threads or 1)
     returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, dtype=bool)
     obs, _ = env.reset()
@@ -1215,33 +1206,7 @@ def evaluate(policy: Policy, args: Args) -> list[float]:
         returns += np.where(running, reward, 0.0)
         running &= ~(terminated | truncated)
     env.close()
-    return returns.tolist()
-
-
-def save_and_evaluate(
-    agent: Agent, args: Args, run_name: str, run_dir: Path, env_stats: dict, device: torch.device, global_step: int
-) -> None:
-    """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes."""
-    if args.save_model:
-        torch.save(
-            {
-                "script": SCRIPT,
-                "args": dataclasses.asdict(args),
-                "agent": agent.state_dict(),
-                "env_statistics": env_stats,
-                "global_step": global_step,
-            },
-            run_dir / "model.pt",
-        )
-        print(f"model saved to {run_dir / 'model.pt'}")
-    if args.eval_episodes:
-        run_evaluation(Policy(agent, args, env_stats, device), args, run_name, run_dir, global_step)
-
-
-def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, global_step: int) -> None:
-    if not args.eval_episodes:
-        raise UsageError("--eval-only needs --eval-episodes N with N > 0")
-    returns = evaluate(policy, args)
+    returns = returns.tolist()
     # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
     with SummaryWriter(str(run_dir)) as writer:
         for episodic_return in returns:
@@ -1250,6 +1215,7 @@ def run_evaluation(policy: Policy, args: Args, run_name: str, run_dir: Path, glo
         f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
         f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
     )
+    return returns
 
 
 # ---------------------------------------------------------------- the run
@@ -1292,26 +1258,23 @@ class Run:
                 raise UsageError(
                     f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
                 )
-            try:
-                restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-            except (RuntimeError, ValueError):
-                raise UsageError(
-                    f"--resume {args.resume}: the saved network does not match these arguments "
-                    f"({network_mismatch(args, checkpoint['args'])})"
-                ) from None
-        except UsageError:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
+        except (UsageError, RuntimeError, ValueError) as e:  # RuntimeError, ValueError: from load_state_dict
             envs.close()
-            raise
+            if isinstance(e, UsageError):
+                raise
+            mismatch = network_mismatch(args, checkpoint["args"])
+            raise UsageError(
+                f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
+            ) from None
+        done = args.eval_only or self.iteration >= self.num_iterations
+        if done:
+            envs.close()
         if args.eval_only:
-            envs.close()
-            policy = Policy(agent, args, checkpoint["env_statistics"], self.device)
-            run_evaluation(policy, args, self.dir.name, self.dir, self.global_step)
-            return False
-        if self.iteration >= self.num_iterations:
-            envs.close()
+            evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
+        elif done:
             print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-            return False
-        return True
+        return not done
 
     def start(self, compiled: bool) -> None:
         """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
@@ -1420,23 +1383,23 @@ class Run:
     def finish(self) -> None:
         """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
         that says where everything went."""
-        save_and_evaluate(self.agent, self.args, self.dir.name, self.dir, self.env_stats, self.device, self.global_step)
+        args, step = self.args, self.global_step
+        if args.save_model:
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
+            print(f"model saved to {self.dir / 'model.pt'}")
+        if args.eval_episodes:
+            evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
         # the last line: its steps, its mean return, and what it left where
         returns = self.progress.returns
         mean = f"{np.mean(returns):.1f}" if returns else "n/a"
-        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(self.args.checkpoint_every)
-        kept += ["model.pt"] * self.args.save_model
-        print(
-            f"finished at global_step={self.global_step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/"
-        )
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
+        print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
 
 def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
-    """loss_and_gradient, compiled by torch.compile unless --no-compile. Uncompiled, with a warning, where the
-    toolchain is missing: a C++ compiler for the CPU, checked here; on CUDA, Triton's C compiler and Python's
-    headers, which show only when the first call compiles (inductor raises before the compiled code runs).
-    stop_requested() says whether a stop signal has come: Ctrl-C reaches the compiler's processes as well (the
-    terminal signals the whole process group), and a compilation it ends is no missing toolchain."""
+    """loss_and_gradient, compiled unless --no-compile; uncompiled, with a warning, where the toolchain is
+    missing (a C++ compiler on the CPU, checked here; on CUDA, Triton's C compiler and Python's headers, which
+    fail the first call). stop_requested(): Ctrl-C reaches the compiler's processes too, and is no failure."""
     if not args.compile:
         return loss_and_gradient
     compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
@@ -1460,31 +1423,24 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
         try:
             return compiled(*inputs, **kwargs)
         except torch._dynamo.exc.BackendCompilerFailed as e:
-            if stop_requested():
-                print(
-                    "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled",
-                    file=sys.stderr,
-                )
-            else:
-                print(
-                    f"warning: torch.compile failed ({str(e).strip().splitlines()[0][:200]}); running uncompiled "
-                    "(it needs a C compiler and Python's headers on CUDA, a C++ compiler on the CPU; or pass "
-                    "--no-compile)",
-                    file=sys.stderr,
-                )
+            why = str(e).strip().splitlines()[0][:200]
+            print(
+                "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"
+                if stop_requested()
+                else f"warning: torch.compile failed ({why}); running uncompiled (it needs a C compiler and Python's "
+                "headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
+                file=sys.stderr,
+            )
             compiled = loss_and_gradient
-            return loss_and_gradient(*inputs, **kwargs)
+            return compiled(*inputs, **kwargs)
 
     return gradient_fn
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
     """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-
-    update checks once, after its last minibatch: a check per minibatch would make the CPU wait for the GPU
-    at every minibatch. The steps from a non-finite one on are lost, not saved: main restores the last state
-    whose parameters it found finite.
-    """
+    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU; the run then
+    restores the last state it found finite."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])

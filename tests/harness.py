@@ -1,6 +1,5 @@
 """Shared helpers for the tests of every training script: import a script, run it, read its logs."""
 
-import dataclasses
 import importlib.util
 import os
 import signal
@@ -92,8 +91,7 @@ def saved_run(module, folder: Path, **overrides):
     agent = module.Agent(11, 3, args)
     with torch.no_grad():
         agent.actor_mean[-1].bias[0] = 5.0  # the first action's mean outside [-1, 1]
-    model_args = dataclasses.replace(args, eval_episodes=0)  # model.pt only, no evaluation
-    module.save_and_evaluate(agent, model_args, folder.name, folder, stats, torch.device("cpu"), 100)
+    module.save_checkpoint(folder / "model.pt", agent, None, stats, args, 100)
     optimizer = module.make_optimizer(agent, args)
     module.save_checkpoint(folder / "checkpoint.pt", agent, optimizer, stats, args, 100, 1)
     return args, agent, stats
