@@ -1143,26 +1143,19 @@ class StopRequest:
     stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
-        self.requested_at, self.checkpoint_path = None, checkpoint_path
+        self.requested, self.requested_at, self.checkpoint_path = False, 0.0, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
-    @property
-    def requested(self) -> bool:
-        return self.requested_at is not None
-
     def _handle(self, signum, frame):
-        if self.requested_at is None:
-            self.requested_at = time.monotonic()
-            print(
-                f"\n{signal.Signals(signum).name}: stopping after this iteration (again to stop now)",
-                file=sys.stderr,
-                flush=True,
-            )
+        if not self.requested:
+            self.requested, self.requested_at = True, time.monotonic()
+            name = signal.Signals(signum).name
+            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
         elif time.monotonic() - self.requested_at > 1.0:
-            if self.checkpoint_path.exists():
-                raise KeyboardInterrupt(f"the last checkpoint written, {self.checkpoint_path}, is kept")
-            raise KeyboardInterrupt("no checkpoint had been written yet: there is nothing to resume")
+            path = self.checkpoint_path
+            kept = "no checkpoint had been written yet: there is nothing to resume"
+            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
 
 
 class Progress:
