@@ -57,6 +57,9 @@ def test_eval_only_defaults_to_ten_episodes(tmp_path):
     assert vsop.parse_args(resume).eval_episodes == 10 and vsop.parse_args(resume).seed == 4
     assert vsop.parse_args([*resume, "--eval-episodes", "3"]).eval_episodes == 3
     assert vsop.parse_args([]).eval_episodes == 0
+    # no episodes to evaluate: refused with the other arguments, before the checkpoint's network is built
+    with pytest.raises(vsop.UsageError, match=r"^--eval-only needs --eval-episodes N with N > 0$"):
+        vsop.validate_args(vsop.parse_args([*resume, "--eval-episodes", "0", "--env-id", "Hopper-v4"]))
 
 
 def test_track_without_wandb_is_a_usage_error(monkeypatch):
