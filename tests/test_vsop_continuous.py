@@ -11,7 +11,7 @@ import torch
 from torch.nn.utils.parametrizations import spectral_norm
 
 import tests.envs  # noqa: F401  (registers the test envs)
-from tests.harness import load_script
+from tests.harness import load_script, scalars
 
 vsop = load_script("vsop_continuous")
 
@@ -424,7 +424,7 @@ def test_advantage_samples_average_posterior_value_samples():
     assert values[:, 0] == pytest.approx(torch.stack(samples).mean(0)[:8].numpy())
 
 
-def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards():
+def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards(tmp_path):
     args = make_args(env_id="Hopper-v4", eval_episodes=2)
     train_envs = vsop.make_envs(args, 1)
     train_envs.reset(seed=0)
@@ -434,8 +434,10 @@ def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards():
     train_envs.close()
     count, mean = stats["obs_rms"][0].count, stats["obs_rms"][0].mean.copy()
     agent = vsop.Agent(11, 3, args)
-    returns = vsop.evaluate(vsop.Policy(agent, args, stats, torch.device("cpu")), args, "unused", 0)
+    returns = vsop.evaluate(vsop.Policy(agent, args, stats, torch.device("cpu")), args, tmp_path, 7)
     assert len(returns) == 2
+    # every episode is logged at the step of the evaluated policy, in the run folder it is given
+    assert scalars(tmp_path)["eval/episodic_return"] == [(7, pytest.approx(r)) for r in returns]
     # the statistics evaluate() was given are the ones it used, unchanged by its episodes
     assert stats["obs_rms"][0].count == count and np.array_equal(stats["obs_rms"][0].mean, mean)
     envs = vsop.make_envs(args, 1, None, evaluation=True)
