@@ -1143,13 +1143,17 @@ class StopRequest:
     stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
-        self.requested, self.requested_at, self.checkpoint_path = False, 0.0, checkpoint_path
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
     def _handle(self, signum, frame):
-        if not self.requested:
-            self.requested, self.requested_at = True, time.monotonic()
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
             name = signal.Signals(signum).name
             print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
         elif time.monotonic() - self.requested_at > 1.0:
@@ -1335,6 +1339,10 @@ class Run:
         self.args, self.checkpoint = args, None
         if args.resume is not None:
             checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
+            if not args.eval_only and "optimizer" not in self.checkpoint:
+                raise UsageError(
+                    f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
+                )
             self.dir = checkpoint_path.parent
         else:
             self.dir = Path("runs", new_run_name(args))
@@ -1366,27 +1374,22 @@ class Run:
             return True
         args, checkpoint = self.args, self.checkpoint
         try:
-            if not args.eval_only and "optimizer" not in checkpoint:
-                raise UsageError(
-                    f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
-                )
             restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-        except (UsageError, RuntimeError, ValueError) as e:  # RuntimeError, ValueError: from load_state_dict
+        except (RuntimeError, ValueError):  # from load_state_dict
             envs.close()
-            if isinstance(e, UsageError):
-                raise
             mismatch = network_mismatch(args, checkpoint["args"])
             raise UsageError(
                 f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
             ) from None
-        done = args.eval_only or self.iteration >= self.num_iterations
-        if done:
-            envs.close()
         if args.eval_only:
+            envs.close()
             evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
-        elif done:
+            return False
+        if self.iteration >= self.num_iterations:
+            envs.close()
             print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-        return not done
+            return False
+        return True
 
     def start(self, compiled: bool) -> None:
         """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""

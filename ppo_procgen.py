@@ -913,13 +913,17 @@ class StopRequest:
     stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
-        self.requested, self.requested_at, self.checkpoint_path = False, 0.0, checkpoint_path
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
     def _handle(self, signum, frame):
-        if not self.requested:
-            self.requested, self.requested_at = True, time.monotonic()
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
             name = signal.Signals(signum).name
             print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
         elif time.monotonic() - self.requested_at > 1.0:
@@ -1031,6 +1035,8 @@ class Run:
         self.args, self.checkpoint = args, None
         if args.resume is not None:
             checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
+            if "optimizer" not in self.checkpoint:
+                raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
             self.dir = checkpoint_path.parent
         else:
             self.dir = Path("runs", new_run_name(args))
@@ -1057,13 +1063,9 @@ class Run:
             return True
         args, checkpoint = self.args, self.checkpoint
         try:
-            if "optimizer" not in checkpoint:
-                raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
             restore_checkpoint(checkpoint, agent, optimizer, envs)
-        except (UsageError, RuntimeError, ValueError, KeyError) as e:  # the last three: from load_state_dict
+        except (RuntimeError, ValueError, KeyError):  # from load_state_dict
             close_envs(envs, test_envs)
-            if isinstance(e, UsageError):
-                raise
             mismatch = network_mismatch(args, checkpoint["args"])
             raise UsageError(
                 f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
