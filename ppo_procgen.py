@@ -76,8 +76,8 @@ class Args:
     """print a line for every finished episode, as CleanRL does (the progress shows the mean return of the last 20)"""
 
     # Checkpoints
-    checkpoint_every: int = 10
-    """write runs/{run_name}/checkpoint.pt every this many iterations (0 disables)"""
+    checkpoint_every: int = 163_840
+    """write runs/{run_name}/checkpoint.pt every this many steps (and at the end; 0 disables)"""
     resume: str | None = None
     """continue the run of this checkpoint (the file or its run folder)"""
     save_model: bool = False
@@ -986,6 +986,12 @@ class Progress:
         self.bar.close()
 
 
+def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
+    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): checkpoints
+    are paced in steps, whatever the number of steps an iteration takes."""
+    return every > 0 and global_step // every > (global_step - steps) // every
+
+
 def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
     """One line before training: what runs, where its logs go, and how."""
     config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
@@ -1124,7 +1130,7 @@ class Run:
             self.progress.episode(episodic_return)
 
     def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch) -> bool:
-        """Checks the parameters and logs every iteration, checkpoints every checkpoint_every iterations; True if
+        """Checks the parameters and logs every iteration, checkpoints every checkpoint_every steps; True if
         a signal asked the run to stop (its checkpoint is then saved)."""
         args, step, last = self.args, self.global_step, iteration == self.num_iterations
         if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
@@ -1140,7 +1146,9 @@ class Run:
         if sps is not None:
             self.writer.add_scalar("charts/SPS", sps, step)
         stopping = self.stop.requested and not last
-        if stopping or (args.checkpoint_every and (iteration % args.checkpoint_every == 0 or last)):
+        if stopping or (
+            args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
+        ):
             self.save_checkpoint(step, iteration)
         if stopping:
             self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after

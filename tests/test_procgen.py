@@ -303,22 +303,41 @@ def test_missing_qt_runtime_is_a_one_line_error_naming_the_package(monkeypatch):
     )
 
 
-@pytest.mark.parametrize("name", SCRIPTS)
-def test_a_no_cuda_run_never_initialises_cuda_and_resumes(name, monkeypatch, tmp_path, two_visible_gpus):
-    # a run on fake envs (the real ones cannot see CUDA): two iterations, a checkpoint, and one more on resume
-    script = SCRIPTS[name]
-    monkeypatch.chdir(tmp_path)
+SMALL = {"num_envs": 2, "num_steps": 8, "num_minibatches": 2, "update_epochs": 1, "compile": False}
+
+
+def use_fake_envs(script, monkeypatch):
+    """Runs of script on two FakeProcgen envs (episodes of 3 and 30 steps), for the training and the test levels."""
 
     def fake_make_envs(args, num_levels, seed, scale_rewards=False):
         return script.EnvPoolVector(FakeProcgen([3, 30], marker=int(num_levels == 0)), 2, args.gamma, scale_rewards)
 
     monkeypatch.setattr(script, "make_envs", fake_make_envs)
-    small = {"num_envs": 2, "num_steps": 8, "num_minibatches": 2, "update_epochs": 1, "compile": False}
-    script.main(make_args(script, total_timesteps=32, **small))
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_a_no_cuda_run_never_initialises_cuda_and_resumes(name, monkeypatch, tmp_path, two_visible_gpus):
+    # a run on fake envs (the real ones cannot see CUDA): two iterations, a checkpoint, and one more on resume
+    script = SCRIPTS[name]
+    monkeypatch.chdir(tmp_path)
+    use_fake_envs(script, monkeypatch)
+    script.main(make_args(script, total_timesteps=32, **SMALL))
     (run_dir,) = run_dirs(tmp_path)
-    script.main(make_args(script, resume=str(run_dir), total_timesteps=48, **small))
+    script.main(make_args(script, resume=str(run_dir), total_timesteps=48, **SMALL))
     assert [step for step, _ in scalars(run_dir)["losses/value_loss"]] == [16, 32, 48]
     assert two_visible_gpus == []
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_checkpoints_are_paced_in_steps(name, monkeypatch, tmp_path):
+    # iterations of 16 steps: --checkpoint-every 32 saves after the 2nd and the 4th, and the run's end saves the 5th
+    script = SCRIPTS[name]
+    monkeypatch.chdir(tmp_path)
+    use_fake_envs(script, monkeypatch)
+    saved, save = [], script.save_checkpoint
+    monkeypatch.setattr(script, "save_checkpoint", lambda *a, **kw: (saved.append(a[5]), save(*a, **kw)))
+    assert script.main(make_args(script, total_timesteps=80, checkpoint_every=32, **SMALL)) == 0
+    assert saved == [32, 64, 80]
 
 
 # ---------------------------------------------------------------- runs on EnvPool
