@@ -465,7 +465,6 @@ def train_asynchronously(run: "Run") -> int:
     ]
     progress.print(f"{args.num_workers} asynchronous workers (Hogwild) on the CPU")
     global_step = start * batch_size
-    last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), global_step, start))
     running, iterations_of, failure = set(range(args.num_workers)), [0] * args.num_workers, None
     shown = start  # the furthest iteration the progress has shown
     for worker in workers:
@@ -482,27 +481,12 @@ def train_asynchronously(run: "Run") -> int:
                     raise RuntimeError(f"worker {dead[0]} died (exit code {workers[dead[0]].exitcode})") from None
                 continue
             if kind == "episode":
-                episode_step, episodic_return, length = message
-                if args.print_episodes:
-                    progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-                writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
-                writer.add_scalar("charts/episodic_length", length, episode_step)
-                progress.episode(episodic_return)
+                run.log_episode(*message)
             elif kind == "losses":
                 iteration, lr, stats, explained, histograms = message
-                step, shown = iteration * batch_size, max(shown, iteration)
+                shown = max(shown, iteration)
                 sps = progress.iteration(shown, shown * batch_size, show=True)  # iterations end out of order
-                if not all(torch.isfinite(p).all() for p in agent.parameters()):
-                    raise Diverged(f"non-finite parameters after iteration {iteration}")
-                last_finite = copy.deepcopy((agent.state_dict(), optimizer.state_dict(), step, iteration))
-                writer.add_scalar("charts/learning_rate", lr, step)
-                for name, value in stats.items():
-                    writer.add_scalar(f"losses/{name}", value, step)
-                writer.add_scalar("losses/explained_variance", explained, step)
-                for name, values in histograms.items():
-                    writer.add_histogram(f"histograms/{name}", values, step)
-                if sps is not None:
-                    writer.add_scalar("charts/SPS", sps, step)
+                run.log(iteration, iteration * batch_size, lr, stats, explained, histograms, sps)
             elif kind == "statistics":
                 worker_stats[worker] = message[0]
             elif kind == "done":
@@ -546,10 +530,10 @@ def train_asynchronously(run: "Run") -> int:
             return EXIT_STOPPED
     except Diverged as e:
         end_workers(workers)
-        agent.load_state_dict(last_finite[0])
-        optimizer.load_state_dict(last_finite[1])
-        stats = merged_statistics(worker_stats)
-        save_checkpoint(checkpoint_path, agent, optimizer, stats, args, last_finite[2], last_finite[3])
+        agent_state, optimizer_state, step, iteration = run.last_finite
+        agent.load_state_dict(agent_state)
+        optimizer.load_state_dict(optimizer_state)
+        save_checkpoint(checkpoint_path, agent, optimizer, merged_statistics(worker_stats), args, step, iteration)
         raise Diverged(f"{e}; the last finite state is saved to {checkpoint_path}") from None
     finally:
         end_workers(workers)
@@ -1421,17 +1405,19 @@ class Run:
         self.stop = StopRequest(self.checkpoint_path)
         self.progress = Progress(args, self.num_iterations, self.global_step)
         # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
-        self.last_finite = self.state()
+        self.last_finite = self.state(self.global_step, self.iteration)
 
-    def state(self) -> tuple:
-        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), self.global_step, self.iteration))
+    def state(self, global_step: int, iteration: int) -> tuple:
+        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), global_step, iteration))
 
     def stop_requested(self) -> bool:
         return self.stop.requested
 
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way."""
-        episode_step = self.global_step + (step + 1) * self.args.num_envs
+        self.log_episode(self.global_step + (step + 1) * self.args.num_envs, episodic_return, length)
+
+    def log_episode(self, episode_step: int, episodic_return: float, length: int) -> None:
         if self.args.print_episodes:
             self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
         self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
@@ -1449,17 +1435,8 @@ class Run:
         log_now = stopping or last or crossed_multiple(args.log_every, step, self.batch_size)
         sps = self.progress.iteration(iteration, step, show=log_now)
         if log_now:
-            if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
-                raise Diverged(f"non-finite parameters at iteration {iteration}")
-            self.last_finite = self.state()
-            self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
-            for name, value in stats.items():
-                self.writer.add_scalar(f"losses/{name}", value.item(), step)
-            self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
-            for name, values in advantage_histograms(batch).items():
-                self.writer.add_histogram(f"histograms/{name}", values, step)
-            if sps is not None:
-                self.writer.add_scalar("charts/SPS", sps, step)
+            lr, stats = self.optimizer.param_groups[0]["lr"], {name: value.item() for name, value in stats.items()}
+            self.log(iteration, step, lr, stats, explained_variance(batch), advantage_histograms(batch), sps)
         if stopping or (
             args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
         ):
@@ -1471,6 +1448,20 @@ class Run:
                 f"continue with --resume {self.dir}"
             )
         return stopping
+
+    def log(self, iteration: int, step: int, lr: float, stats: dict, explained: float, histograms: dict, sps) -> None:
+        """Check the parameters (Diverged if one is not finite), keep them as the last finite state, and log."""
+        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
+            raise Diverged(f"non-finite parameters at iteration {iteration}")
+        self.last_finite = self.state(step, iteration)
+        self.writer.add_scalar("charts/learning_rate", lr, step)
+        for name, value in stats.items():
+            self.writer.add_scalar(f"losses/{name}", value, step)
+        self.writer.add_scalar("losses/explained_variance", explained, step)
+        for name, values in histograms.items():
+            self.writer.add_histogram(f"histograms/{name}", values, step)
+        if sps is not None:
+            self.writer.add_scalar("charts/SPS", sps, step)
 
     def save_checkpoint(self, global_step: int, iteration: int) -> None:
         env_stats = env_statistics(self.envs, self.args)

@@ -1200,10 +1200,10 @@ class Run:
         self.stop = StopRequest(self.checkpoint_path)
         self.progress = Progress(args, self.num_iterations, self.global_step)
         # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
-        self.last_finite = self.state()
+        self.last_finite = self.state(self.global_step, self.iteration)
 
-    def state(self) -> tuple:
-        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), self.global_step, self.iteration))
+    def state(self, global_step: int, iteration: int) -> tuple:
+        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), global_step, iteration))
 
     def stop_requested(self) -> bool:
         return self.stop.requested
@@ -1229,17 +1229,8 @@ class Run:
         log_now = stopping or last or crossed_multiple(args.log_every, step, self.batch_size)
         sps = self.progress.iteration(iteration, step, show=log_now)
         if log_now:
-            if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
-                raise Diverged(f"non-finite parameters at iteration {iteration}")
-            self.last_finite = self.state()
-            self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
-            for name, value in stats.items():
-                self.writer.add_scalar(f"losses/{name}", value.item(), step)
-            self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
-            for name, values in advantage_histograms(batch).items():
-                self.writer.add_histogram(f"histograms/{name}", values, step)
-            if sps is not None:
-                self.writer.add_scalar("charts/SPS", sps, step)
+            lr, stats = self.optimizer.param_groups[0]["lr"], {name: value.item() for name, value in stats.items()}
+            self.log(iteration, step, lr, stats, explained_variance(batch), advantage_histograms(batch), sps)
             for name, seconds in timings.items():
                 self.writer.add_scalar(f"time/{name}", seconds, step)
         if stopping or (
@@ -1253,6 +1244,20 @@ class Run:
                 f"continue with --resume {self.dir}"
             )
         return stopping
+
+    def log(self, iteration: int, step: int, lr: float, stats: dict, explained: float, histograms: dict, sps) -> None:
+        """Check the parameters (Diverged if one is not finite), keep them as the last finite state, and log."""
+        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
+            raise Diverged(f"non-finite parameters at iteration {iteration}")
+        self.last_finite = self.state(step, iteration)
+        self.writer.add_scalar("charts/learning_rate", lr, step)
+        for name, value in stats.items():
+            self.writer.add_scalar(f"losses/{name}", value, step)
+        self.writer.add_scalar("losses/explained_variance", explained, step)
+        for name, values in histograms.items():
+            self.writer.add_histogram(f"histograms/{name}", values, step)
+        if sps is not None:
+            self.writer.add_scalar("charts/SPS", sps, step)
 
     def save_checkpoint(self, global_step: int, iteration: int) -> None:
         env_stats = env_statistics(self.envs, self.args)
