@@ -18,7 +18,10 @@ kilobytes for a 3M-step MuJoCo run, holding
   global step it logged a scalar at, evaluations aside), episodes (training
   episodes), sps (the last charts/SPS it logged: steps per second since its
   process started), wall_time_s and attempts (summed over the ledger's
-  records of the run: a resumed run has several), ended, device (from its
+  records of the run: a resumed run has several), attempts_unrecorded
+  (only where some are: attempts that started and ended without the ledger
+  seeing their end, as when the machine stopped; counted in attempts, their
+  time missing from wall_time_s), ended, device (from its
   log's first line, where the log is still there) and machine (platform, CPU
   model and count, GPU names, torch version, as run.py recorded them where
   the run ran; `machine_source: export` where the ledger is older than that
@@ -118,6 +121,7 @@ def metadata(run_dir: Path, records: list[dict], steps_run: int, episodes: int, 
     last = records[-1]
     key = json.loads(last["key"])
     ends = [r for r in records if r["status"] != "started"]
+    starts = sum(r["status"] == "started" for r in records)  # none in ledgers older than the start records
     machine = last.get("machine")
     meta = {
         "run_folder": run_dir.name,
@@ -132,7 +136,8 @@ def metadata(run_dir: Path, records: list[dict], steps_run: int, episodes: int, 
         "episodes": episodes,
         "sps": sps,
         "wall_time_s": round(sum(float(r.get("duration_s") or 0) for r in ends), 2),
-        "attempts": len(ends),
+        "attempts": max(starts, len(ends)),
+        **({"attempts_unrecorded": starts - len(ends)} if starts > len(ends) else {}),
         "ended": None,
         "device": device_from_log(last.get("log")),
         "machine": machine or machine_info(sys.executable),

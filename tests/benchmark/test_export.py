@@ -62,6 +62,18 @@ def grid(tmp_path: Path) -> Path:
     return runs
 
 
+def test_an_attempt_whose_end_the_ledger_lacks_is_counted_and_named(tmp_path: Path):
+    # a first attempt killed with its machine (a start, no end), then a resumed one that finished
+    runs, folder = tmp_path / "runs", "Hopper-v4__alpha__1__1700000001"
+    write_events(runs / folder, [1.0, 2.0], 100)
+    started = {"key": key("alpha", 1), "status": "started", "run_dir": folder}
+    finished = started | {"status": "finished", "returncode": 0, "duration_s": 20.0, "machine": MACHINE}
+    (runs / common.LEDGER_NAME).write_text("".join(json.dumps(r) + "\n" for r in (started, started, finished)))
+    assert export.main([str(runs), "--out", str(tmp_path / "export")]) == 0
+    meta, _ = common.read_export(tmp_path / "export" / f"{folder}.csv.gz")
+    assert (meta["attempts"], meta["attempts_unrecorded"], meta["wall_time_s"]) == (2, 1, 20.0)
+
+
 def test_exports_finished_runs_with_their_metadata_and_episodes(grid: Path, tmp_path: Path, capsys):
     out = tmp_path / "export"
     assert export.main([str(grid.parent), "--out", str(out)]) == 0  # the grid's folder or its runs/
@@ -85,6 +97,7 @@ def test_exports_finished_runs_with_their_metadata_and_episodes(grid: Path, tmp_
     # steps run: the last step of any scalar; SPS: the last one logged
     assert (meta["steps_run"], meta["episodes"], meta["sps"]) == (3072, 30, 1234.0)
     assert (meta["wall_time_s"], meta["attempts"], meta["ended"]) == (60.5, 1, "2026-01-02T03:05:05")
+    assert "attempts_unrecorded" not in meta  # every attempt's end is in the ledger
     assert (meta["machine"], meta["machine_source"]) == (MACHINE, "run")
     # The resumed run: both attempts counted; its ledger predates the machine record, so the exporting one's.
     meta2, _ = common.read_export(out / "Hopper-v4__alpha__2__1700000002.csv.gz")
