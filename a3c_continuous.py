@@ -889,7 +889,9 @@ def make_envs(
     """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
     spaces = env_spaces(args.env_id)
     if not isinstance(spaces[1], gym.spaces.Box):
-        raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box")
+        other = f"{SCRIPT.replace('_continuous', '_discrete')}.py"  # where there is one beside this script
+        hint = f" (for Discrete actions: {other})" if Path(__file__).with_name(other).exists() else ""
+        raise UsageError(f"{args.env_id} has a {type(spaces[1]).__name__} action space; {SCRIPT} needs a Box{hint}")
     leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
     if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
         raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")

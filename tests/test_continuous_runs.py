@@ -200,6 +200,16 @@ def test_own_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypa
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_an_env_of_discrete_actions_is_refused_naming_the_discrete_script_where_there_is_one(script):
+    module = MODULES[script]
+    with pytest.raises(module.UsageError) as error:
+        module.make_envs(module.Args(env_id="CartPole-v1"), 1)
+    discrete = {"a3c_continuous", "dpo_continuous", "ppo_continuous", "vsop_continuous"}  # rmpg, vsppo: none
+    hint = f" (for Discrete actions: {script.replace('continuous', 'discrete')}.py)" if script in discrete else ""
+    assert str(error.value) == f"CartPole-v1 has a Discrete action space; {script} needs a Box{hint}"
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 @pytest.mark.slow
 def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
