@@ -196,10 +196,11 @@ def gaussian_log_prob(action: torch.Tensor, mean: torch.Tensor, logstd: torch.Te
 
 
 def make_optimizer(agent: Agent, args: Args) -> torch.optim.Optimizer:
-    """RMSprop, as in A3C, with torch's smoothing constant alpha = 0.99, or Adam without weight decay; foreach: one
-    kernel per operation for all parameters instead of one per parameter, which matters at 5 steps an update."""
+    """RMSprop, as in A3C, with torch's smoothing constant alpha = 0.99, or Adam without weight decay. Fused Adam
+    (one kernel for all parameters) or foreach RMSprop (one per operation; torch has no fused RMSprop), not one
+    kernel per parameter and operation: the step's overhead decides the speed at a few steps an update."""
     if args.optimizer == "adam":
-        return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, foreach=True)
+        return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
     return torch.optim.RMSprop(agent.parameters(), lr=args.learning_rate, eps=args.adam_eps, alpha=0.99, foreach=True)
 
 

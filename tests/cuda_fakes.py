@@ -130,7 +130,7 @@ def check_restore_cuda_rng(module, calls: list) -> None:
 
 def check_one_host_read_per_update(module, reads: list) -> None:
     """An update reads one value on the host (under host_reads, whose reads are `reads`), however many
-    minibatches. The step counts of an optimiser that is not fused (Adam with foreach) are read too, but torch
+    minibatches. The step counts of an optimiser that is not fused (RMSprop, with foreach) are read too, but torch
     keeps them on the CPU on a GPU as well: no synchronisation, so they do not count."""
     for num_minibatches in (2, 8):
         agent, optimizer, args, batch = tiny_setup(module, num_minibatches)

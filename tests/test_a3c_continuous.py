@@ -104,7 +104,7 @@ def test_adam_with_the_given_epsilon():
     assert type(optimizer) is torch.optim.Adam
     group = optimizer.param_groups[0]
     assert (group["lr"], group["eps"], group["betas"], group["weight_decay"]) == (5.5e-4, 1e-5, (0.9, 0.999), 0)
-    assert (group["amsgrad"], group["foreach"]) == (False, True)
+    assert (group["amsgrad"], group["fused"]) == (False, True)
 
 
 def test_an_unknown_optimizer_is_refused_by_the_command_line(capsys):
