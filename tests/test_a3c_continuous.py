@@ -232,20 +232,3 @@ def test_asynchronous_workers_share_one_model_stop_on_sigterm_and_resume(tmp_pat
     initial = a3c.Agent(11, 3, make_args()).state_dict()
     model = torch.load(run_dir / "model.pt", weights_only=False)["agent"]
     assert all(not torch.equal(initial[name], model[name]) for name in initial)
-
-
-@pytest.mark.slow
-def test_a_worker_s_non_finite_loss_stops_the_run_with_the_last_finite_state_saved(tmp_path):
-    flags = ["--env-id", "tests.envs:NanReward-v0", "--num-workers", "2", "--total-timesteps", "1000", *FAST[2:]]
-    result = run_script("a3c_continuous", *flags, cwd=tmp_path)
-    assert result.returncode == 3 and "Traceback" not in result.stderr, result.stderr[-3000:]
-    (run_dir,) = run_dirs(tmp_path)
-    # the first report of either worker's first iteration (1 or 2) stops the run
-    assert re.fullmatch(
-        r"a3c_continuous\.py: error: non-finite loss at iteration [12]; the last finite state is saved to "
-        + re.escape(f"runs/{run_dir.name}/checkpoint.pt"),
-        result.stderr.splitlines()[-1],
-    )
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert (state["iteration"], state["global_step"]) == (0, 0)
-    assert all(torch.isfinite(v).all() for v in state["agent"].values())

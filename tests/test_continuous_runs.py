@@ -228,18 +228,20 @@ def test_cuda_flag_without_cuda_falls_back_with_a_warning(tmp_path):
     assert "warning: CUDA is not available; running on the CPU" in result.stderr
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize(
+    "script, extra", [(script, []) for script in SCRIPTS] + [("a3c_continuous", ["--num-workers", "2"])]
+)
 @pytest.mark.slow
-def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, script):
-    result = run_script(
-        script, "--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024", *SHORT, cwd=tmp_path
-    )
+def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, script, extra):
+    flags = ["--env-id", "tests.envs:NanReward-v0", "--total-timesteps", "1024", *SHORT, *extra]
+    result = run_script(script, *flags, cwd=tmp_path)
     assert_clean_exit(result, 3)
     (run_dir,) = run_dirs(tmp_path)
-    assert (
-        f"{script}.py: error: non-finite loss at iteration 1; the last finite state is saved to "
-        f"runs/{run_dir.name}/checkpoint.pt"
-    ) in result.stderr.splitlines()
+    saved = f"; the last finite state is saved to runs/{run_dir.name}/checkpoint.pt"
+    # asynchronous workers: the first report of either worker's first iteration (1 or 2) stops the run
+    iterations = (1, 2) if extra else (1,)
+    lines = result.stderr.splitlines()
+    assert any(f"{script}.py: error: non-finite loss at iteration {i}{saved}" in lines for i in iterations)
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert state["iteration"] == 0 and state["global_step"] == 0
     assert all(torch.isfinite(v).all() for v in state["agent"].values())
