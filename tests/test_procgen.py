@@ -291,7 +291,8 @@ def test_missing_qt_runtime_is_a_one_line_error_naming_the_package(monkeypatch):
     loader_error = ImportError("libQt5Gui.so.5: cannot open shared object file: No such file or directory")
     monkeypatch.setattr(envpool.procgen, "_PROCGEN_IMPORT_ERROR", loader_error)
     for name in ("ProcgenEnvSpec", "ProcgenDMEnvPool", "ProcgenGymnasiumEnvPool"):
-        monkeypatch.delattr(envpool.procgen, name)
+        if name in vars(envpool.procgen):  # absent already where the machine has no Qt
+            monkeypatch.delattr(envpool.procgen, name)
     with pytest.raises(ImportError) as raised:
         envpool.make_gymnasium("CoinrunEasy-v0", num_envs=1)
     assert str(raised.value) == ENVPOOL_QT_ERROR  # the text the script has to recognise
