@@ -1,3 +1,15 @@
+# /// script
+# requires-python = ">=3.11"
+# dependencies = [
+#     "torch>=2.4",
+#     "numpy>=2",
+#     "tyro>=0.8",
+#     "tensorboard>=2.10",
+#     "tqdm>=4.60",
+#     "gymnasium>=1.1",
+#     "envpool>=1.2.5",
+# ]
+# ///
 """PPO for ProcGen (EnvPool), as in CleanRL's ppo_procgen.py: the baseline of the paper's Appendix E.3.
 
 Proximal Policy Optimization (Schulman et al., 2017) with the IMPALA CNN of Espeholt et al. (2018), one torso
@@ -15,20 +27,15 @@ Usage:
 
 import collections
 import contextlib
-import copy
 import dataclasses
 import datetime
-import difflib
 import importlib.util
 import os
 import random
-import shutil
 import signal
 import sys
 import time
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -38,10 +45,13 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from gymnasium.wrappers.utils import RunningMeanStd
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 SCRIPT = Path(__file__).stem
+# what a checkpoint names: the algorithm, not the file (a renamed copy still reads its runs)
+ALGORITHM = "ppo_procgen"
 
 
 @dataclass
@@ -53,7 +63,7 @@ class Args:
     seed: int = 1
     """seed of the experiment"""
     config: str | None = None
-    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    """a TOML file of Args fields (presets: the project's configs/); flags given on the command line override it"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
@@ -61,7 +71,7 @@ class Args:
     torch_threads: int = 1
     """CPU threads for torch; more can speed up the CNN on an idle CPU of many cores, and slow it down on a busy one"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (10 to 30 s at the start; README: when it pays on a CPU)"""
+    """compile the loss with torch.compile (10 to 30 s at the start; the project's README: when it pays on a CPU)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -408,16 +418,15 @@ def minibatch_loss(
 
 
 def loss_and_gradient(agent: Agent, *minibatch, args: Args) -> tuple[torch.Tensor, ...]:
-    """minibatch_loss(agent, *minibatch, args) and its gradient, clipped to a global norm of max_grad_norm and
-    left in the parameters' .grad for the optimiser's step: the part of the update that --compile compiles, the
-    backward pass included (the step is not: torch.optim breaks a compiled graph there). Returns the loss and the
-    rest of what minibatch_loss returns, detached, and the norm of the gradient before clipping."""
+    """The minibatch step but the optimiser's: minibatch_loss(agent, *minibatch, args), optimizer.zero_grad(),
+    loss.backward() and the gradient clipped to a global norm of max_grad_norm. --compile compiles it as one
+    graph, the backward pass included; torch.optim's step would break the graph, so update takes it right after.
+    Returns the loss and the rest of what minibatch_loss returns, detached, and the gradient's norm before clipping."""
     loss, *stats = minibatch_loss(agent, *minibatch, args)
-    params = list(agent.parameters())
-    for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+    for p in agent.parameters():  # optimizer.zero_grad(), which torch.compile does not trace
         p.grad = None
     loss.backward()
-    grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
     return loss.detach(), *(stat.detach() for stat in stats), grad_norm
 
 
@@ -432,7 +441,8 @@ def update(
     """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
     With --target-kl, no further epoch starts once the last minibatch's approx_kl exceeds it. gradient_fn is
-    loss_and_gradient or its compiled version (compile_gradient). Returns the statistics logged as losses/.
+    loss_and_gradient or its compiled version (compile_gradient). Returns the statistics that
+    main logs as losses/: to log one more, add an entry to this dict.
     """
     agent.train()
     device = batch.obs.device
@@ -452,6 +462,7 @@ def update(
         shuffled = [t[perm] for t in (obs, actions, old_logprobs, advantages, returns, old_values)]
         for start in range(0, batch_size, minibatch_size):
             minibatch = (t[start : start + minibatch_size] for t in shuffled)
+            # the loss, zero_grad, backward and clipping (loss_and_gradient), then the optimiser's step
             loss, pg_loss, v_loss, entropy_loss, old_approx_kl, approx_kl, clipfrac, grad_norm = gradient_fn(
                 agent, *minibatch, args=args
             )
@@ -489,34 +500,38 @@ def main(args: Args) -> int:
     test_envs = make_envs(args, 0, args.seed + 10_000 + run.iteration) if args.test_envs else None
     agent = Agent(envs.num_actions, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    gradient_fn = compile_gradient(args, run.device, run.stop_requested)
+    gradient_fn = compile_gradient(args)
     if not run.resume(agent, optimizer, envs, test_envs):  # the run had already finished
         return 0
-    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signal handlers, progress
+    writer = run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, signal handlers, progress
 
     envs.reset()
     if test_envs is not None:
         test_envs.reset()
-    with run.guard():  # on divergence, saves the last finite state; closes the envs and the logs
+    with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
                 optimizer.param_groups[0]["lr"] = run.lr_at(iteration)
             batch = rollout_and_advantages(agent, envs, test_envs, args, run.device, run.on_episode)
             run.global_step += run.batch_size
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
-            if run.end_iteration(iteration, stats, batch):  # logs and checkpoints; True on a stop signal
+            step = run.global_step
+            writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step)
+            for name, value in stats.items():
+                writer.add_scalar(f"losses/{name}", value, step)
+            writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+            for name, values in advantage_histograms(batch).items():
+                writer.add_histogram(f"histograms/{name}", values, step)
+            if run.end_iteration(iteration):  # progress and checkpoints; True on a stop signal
                 return EXIT_STOPPED
     run.finish()  # model.pt with --save-model
     return 0
 
 
 # ==================================================================================================
-# Plumbing: configuration, validation, environments, checkpoints, signals, progress.
-# The same in every script of the family (tests/test_script_family.py keeps it so).
+# Plumbing: configuration, environments, checkpoints, signals, progress. The same in every script of
+# the family (in the project this file comes from, tests/test_script_family.py keeps it so).
 # ==================================================================================================
-
-
-# ---------------------------------------------------------------- errors
 
 
 class UsageError(Exception):
@@ -530,96 +545,59 @@ class Diverged(Exception):
 # the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
 # try again later); a finished run exits 0, so a grid runner knows which runs to resume
 EXIT_STOPPED = 75
+CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "progress", "print_episodes")
 
 
 # ---------------------------------------------------------------- configuration
 
 
-def load_config(path: str) -> dict:
-    """Read a TOML file of Args fields, checking every key and the type of every value."""
-    try:
-        with open(path, "rb") as f:
-            values = tomllib.load(f)
-    except FileNotFoundError:
-        raise UsageError(f"config file not found: {path}") from None
-    except OSError as e:
-        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise UsageError(f"malformed config file {path}: {e}") from None
-    fields = {f.name: f for f in dataclasses.fields(Args)}
-    hints = typing.get_type_hints(Args)
-    for key, value in values.items():
-        if key not in fields or key == "config":
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
-        if not _has_type(value, hints[key]):
-            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
-        if hints[key] is float:  # TOML writes 2048 for 2048.0
-            values[key] = float(value)
-    return values
-
-
-def _has_type(value, hint) -> bool:
-    if typing.get_origin(hint) is Literal:
-        return value in typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, hint)
-
-
-def _type_name(hint) -> str:
-    if typing.get_origin(hint) is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(hint))
-    return getattr(hint, "__name__", str(hint))
-
-
-# settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "progress", "print_episodes")
-
-
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. A new run
-    with --config takes the file's name as its default exp name."""
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
+    keys become flags before the user's own, so that tyro checks them; a new run with --config takes the file's
+    name as its default exp name."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
     if args.resume is not None:
         saved = load_checkpoint(args.resume)[1]["args"]
         known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
         defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    elif args.config is not None:
-        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
-    if args.config is not None:
-        defaults = dataclasses.replace(defaults, **load_config(args.config))
-    if defaults != Args():
-        args = tyro.cli(Args, args=argv, default=defaults)
-    if "--cuda" in (sys.argv[1:] if argv is None else argv) and not torch.cuda.is_available():
+    if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
-    return args
+    preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
+    if not preset and defaults == Args():
+        return args
+    try:
+        return tyro.cli(Args, args=preset + argv, default=defaults)
+    except SystemExit as e:
+        if e.code:
+            print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
+        raise
+
+
+def config_flags(path: str, new_run: bool) -> list[str]:
+    """The keys of a TOML file of Args fields as command-line flags: `key = value` is --key value, and a boolean
+    is --key or --no-key."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    flags = ["--exp-name", Path(path).stem] if new_run else []
+    for key, value in values.items():
+        name = key.replace("_", "-")
+        flags += [f"--{name}" if value else f"--no-{name}"] if isinstance(value, bool) else [f"--{name}", str(value)]
+    return flags
 
 
 GAMES = (
-    "bigfish",
-    "bossfight",
-    "caveflyer",
-    "chaser",
-    "climber",
-    "coinrun",
-    "dodgeball",
-    "fruitbot",
-    "heist",
-    "jumper",
-    "leaper",
-    "maze",
-    "miner",
-    "ninja",
-    "plunder",
-    "starpilot",
-)
+    "bigfish bossfight caveflyer chaser climber coinrun dodgeball fruitbot heist jumper leaper maze miner ninja "
+    "plunder starpilot"
+).split()
 
 
 def validate_args(args: Args) -> None:
@@ -652,22 +630,6 @@ def require(args: Args, names: str, ok, what: str) -> None:
 
 
 # ---------------------------------------------------------------- environments
-
-
-class RunningMeanStd:
-    """The running mean and variance of a stream of numbers (Chan et al.'s parallel update)."""
-
-    def __init__(self):
-        self.mean, self.var, self.count = 0.0, 1.0, 1e-4
-
-    def update(self, x: np.ndarray) -> None:
-        if len(x) == 0:
-            return
-        mean, var, n = float(np.mean(x)), float(np.var(x)), len(x)
-        delta, total = mean - self.mean, self.count + n
-        self.mean += delta * n / total
-        self.var = (self.var * self.count + var * n + delta**2 * self.count * n / total) / total
-        self.count = total
 
 
 class EnvPoolVector:
@@ -707,16 +669,15 @@ class EnvPoolVector:
         self.episode_return[done], self.episode_length[done] = 0.0, 0
         if self.scale_rewards:
             self.discounted_return[valid] = self.discounted_return[valid] * self.gamma + reward[valid]
-            self.return_rms.update(self.discounted_return[valid])
+            if valid.any():  # gymnasium's RunningMeanStd takes no empty batch
+                self.return_rms.update(self.discounted_return[valid])
             reward = np.clip(reward / np.sqrt(self.return_rms.var + 1e-8), -10, 10)
             self.discounted_return[done] = 0.0
         self.resetting = done
         return self.obs, reward, done, episodes
 
     def close(self) -> None:
-        close = getattr(self.env, "close", None)
-        if close is not None:
-            close()
+        self.env.close()
 
 
 def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = False) -> EnvPoolVector:
@@ -747,54 +708,26 @@ def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = Fals
     return EnvPoolVector(env, args.num_envs, args.gamma, scale_rewards)
 
 
-def close_envs(*vector_envs: EnvPoolVector | None) -> None:
-    for envs in vector_envs:
-        if envs is not None:
-            envs.close()
-
-
-def network_mismatch(args: Args, saved: dict) -> str:
-    """What differs between a run's saved arguments and these, for the error of a network that does not load
-    (every game has the same observations and actions, so it is a flag)."""
-    changed = [
-        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
-        for k, v in saved.items()
-        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
-    ]
-    return "changed: " + ", ".join(changed)
-
-
 # ---------------------------------------------------------------- checkpoints
-
-
-def env_statistics(envs: EnvPoolVector, args: Args) -> dict:
-    """The running statistics of the reward scaling."""
-    rms = envs.return_rms
-    return {"return_rms": {"mean": rms.mean, "var": rms.var, "count": rms.count}} if args.norm_reward else {}
-
-
-def set_env_statistics(envs: EnvPoolVector, stats: dict) -> None:
-    if "return_rms" in stats:
-        for name, value in stats["return_rms"].items():
-            setattr(envs.return_rms, name, value)
 
 
 def save_checkpoint(
     path: Path,
     agent: Agent,
     optimizer: torch.optim.Optimizer | None,
-    env_stats: dict,
+    envs: EnvPoolVector,
     args: Args,
     global_step: int,
     iteration: int = 0,
 ) -> None:
-    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the reward scaling's
-    statistics (env_statistics). With optimizer=None, a model.pt: the policy alone."""
+    """Write atomically: a run killed while saving keeps its previous checkpoint. The env statistics are those of
+    the reward scaling. With optimizer=None, a model.pt: the policy alone."""
     state = {
-        "script": SCRIPT,
+        "version": CHECKPOINT_VERSION,
+        "algorithm": ALGORITHM,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
-        "env_statistics": env_stats,
+        "env_statistics": {"return_rms": dict(vars(envs.return_rms))} if args.norm_reward else {},
         "global_step": global_step,
     }
     if optimizer is not None:
@@ -811,36 +744,14 @@ def save_checkpoint(
     os.replace(tmp, path)
 
 
-def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: EnvPoolVector) -> None:
-    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
-    agent.load_state_dict(state["agent"])
-    set_env_statistics(envs, state["env_statistics"])
-    if optimizer is not None:
-        optimizer.load_state_dict(state["optimizer"])
-        random.setstate(state["rng"]["python"])
-        np.random.set_state(state["rng"]["numpy"])
-        torch.set_rng_state(state["rng"]["torch"])
-        if torch.cuda.is_initialized():  # the run uses a GPU
-            restore_cuda_rng(state["rng"])
-
-
-def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
-    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's).
-    Earlier versions saved one state per visible GPU, of which the run used the first."""
-    saved = rng["cuda"]
-    if isinstance(saved, list):
-        saved = saved[0] if saved else None
-    if saved is not None:
-        torch.cuda.set_rng_state(saved)
-    else:
-        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
-
-
-def seed_from_state(cpu_state: torch.Tensor) -> int:
-    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
-    CPU generator is left as it is."""
-    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
+def load_network(agent: Agent, state: dict, path: str) -> None:
+    """The saved network into agent; one that does not fit this script's (edited code, other flags) is a
+    UsageError with torch's lines, which name the parameters and their shapes."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except RuntimeError as e:
+        details = "; ".join(line.strip() for line in str(e).splitlines()[1:])
+        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -854,9 +765,13 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         state = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
-    if not isinstance(state, dict) or state.get("script") != SCRIPT:
-        other = state.get("script") if isinstance(state, dict) else None
-        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    version = state.get("version") if isinstance(state, dict) else None
+    if version != CHECKPOINT_VERSION:
+        raise UsageError(
+            f"--resume {path}: a checkpoint of format version {version}; this script reads version {CHECKPOINT_VERSION}"
+        )
+    if state["algorithm"] != ALGORITHM:
+        raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state
 
 
@@ -877,13 +792,13 @@ class Policy:
 
 
 def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
-    refused with the error of the command line, as a UsageError)."""
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another algorithm, or
+    of a network that does not fit, is refused with the error of the command line, as a UsageError)."""
     _, state = load_checkpoint(path)
     known = {f.name for f in dataclasses.fields(Args)}
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
     agent = Agent(state["agent"]["actor.weight"].shape[0], args).to(device)
-    agent.load_state_dict(state["agent"])
+    load_network(agent, state, path)
     return Policy(agent, torch.device(device))
 
 
@@ -901,7 +816,8 @@ def select_device(args: Args) -> torch.device:
 
 
 def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder."""
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder (the env id is one of
+    GAMES: nothing in it that a file system or scp mishandles)."""
     stamp = int(time.time())
     while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
         stamp += 1
@@ -933,22 +849,14 @@ class StopRequest:
 
 
 class Progress:
-    """A progress bar on a terminal (--progress), plain lines otherwise; also measures the SPS, from the end of
-    the first iteration of this invocation on: that iteration includes torch.compile's compilation."""
+    """tqdm's bar on a terminal (--progress), a plain line otherwise; also measures the SPS, from the end of the
+    first iteration of this invocation on: that iteration includes torch.compile's compilation."""
 
     def __init__(self, args: Args, num_iterations: int, global_step: int):
         self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
         self.returns = collections.deque(maxlen=20)
-        self.start, self.announced = None, False  # (time, global_step) at the end of the first iteration
-        self.bar = tqdm(
-            total=self.total_steps,
-            initial=global_step,
-            unit="step",
-            dynamic_ncols=True,
-            file=sys.stdout,
-            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
-            disable=not args.progress,
-        )
+        self.start = None  # (time, global_step) at the end of the first iteration
+        self.bar = tqdm(total=self.total_steps, initial=global_step, unit="step", disable=not args.progress)
 
     def print(self, message: str) -> None:
         if self.bar.disable:
@@ -956,34 +864,22 @@ class Progress:
         else:
             self.bar.write(message)
 
-    def episode(self, episodic_return: float) -> None:
-        self.returns.append(episodic_return)
-
-    def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
-        """The end of an iteration, shown if show; returns the SPS so far if shown (None at the first one)."""
+    def iteration(self, iteration: int, global_step: int) -> int | None:
+        """The end of an iteration, shown; returns the SPS so far (None at the first one)."""
         if self.start is None:
             self.start = (time.time(), global_step)
-        if not show:
-            return None
-        sps, eta, left = None, "n/a", self.total_steps - global_step
-        if global_step > self.start[1]:
-            sps = int((global_step - self.start[1]) / (time.time() - self.start[0]))
-            eta = str(datetime.timedelta(seconds=left // max(sps, 1)))
-            if not self.announced and left > 0:
-                self.announced = True
-                self.print(f"{sps} SPS: about {eta} for the remaining {left:,} steps")
+        elapsed, steps = time.time() - self.start[0], global_step - self.start[1]
+        sps = int(steps / elapsed) if steps else None
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         self.bar.update(global_step - self.bar.n)
-        self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        self.bar.set_postfix_str(f"mean_return={mean_return}")
         if self.bar.disable:
+            eta = datetime.timedelta(seconds=(self.total_steps - global_step) // sps) if sps else "n/a"
             self.print(
                 f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
                 f"mean_return(last 20)={mean_return}, ETA={eta}"
             )
         return sps
-
-    def close(self) -> None:
-        self.bar.close()
 
 
 def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
@@ -1009,9 +905,6 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
     )
     if checkpoint is not None:
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
-        if checkpoint["args"]["total_timesteps"] != args.total_timesteps:
-            saved = checkpoint["args"]["total_timesteps"]
-            print(f"note: --total-timesteps {args.total_timesteps:,} replaces the run's {saved:,}")
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
@@ -1029,12 +922,9 @@ def explained_variance(batch: Batch) -> float:
     return np.nan if var_returns == 0 else float(1 - np.var(batch.returns - batch.values) / var_returns)
 
 
-# ---------------------------------------------------------------- the run
-
-
 class Run:
     """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
-    it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
+    it resumes, the seeds and device, its checkpoints, signals, progress and its end."""
 
     def __init__(self, args: Args):
         validate_args(args)
@@ -1049,9 +939,9 @@ class Run:
         self.checkpoint_path = self.dir / "checkpoint.pt"
         self.batch_size = args.num_envs * args.num_steps
         self.num_iterations = args.total_timesteps // self.batch_size
-        # at the end of the last iteration done (a model.pt has no iteration: resume refuses it)
+        # at the end of the last iteration done
         self.global_step = self.checkpoint["global_step"] if self.checkpoint else 0
-        self.iteration = self.checkpoint.get("iteration", 0) if self.checkpoint else 0
+        self.iteration = self.checkpoint["iteration"] if self.checkpoint else 0
         random.seed(args.seed)
         np.random.seed(args.seed)
         torch.manual_seed(args.seed)
@@ -1064,26 +954,28 @@ class Run:
     ) -> bool:
         """Take over what the run trains, restored from --resume's checkpoint; False if there is nothing to
         train: the run had already finished."""
-        self.agent, self.optimizer, self.envs, self.test_envs = agent, optimizer, envs, test_envs
-        if self.checkpoint is None:
+        self.agent, self.optimizer, self.envs = agent, optimizer, envs
+        self.all_envs = [envs] if test_envs is None else [envs, test_envs]
+        if self.checkpoint is not None:  # what save_checkpoint wrote
+            state = self.checkpoint
+            load_network(agent, state, self.args.resume)
+            vars(envs.return_rms).update(state["env_statistics"].get("return_rms", {}))
+            optimizer.load_state_dict(state["optimizer"])
+            random.setstate(state["rng"]["python"])
+            np.random.set_state(state["rng"]["numpy"])
+            torch.set_rng_state(state["rng"]["torch"])
+            if torch.cuda.is_initialized() and state["rng"]["cuda"] is not None:  # the run uses a GPU, as it did
+                torch.cuda.set_rng_state(state["rng"]["cuda"])
+        if self.iteration < self.num_iterations:
             return True
-        args, checkpoint = self.args, self.checkpoint
-        try:
-            restore_checkpoint(checkpoint, agent, optimizer, envs)
-        except (RuntimeError, ValueError, KeyError):  # from load_state_dict
-            close_envs(envs, test_envs)
-            mismatch = network_mismatch(args, checkpoint["args"])
-            raise UsageError(
-                f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
-            ) from None
-        if self.iteration >= self.num_iterations:
-            close_envs(envs, test_envs)
-            print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-            return False
-        return True
+        print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
+        for vector_env in self.all_envs:
+            vector_env.close()
+        return False
 
-    def start(self, compiled: bool) -> None:
-        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
+    def start(self, compiled: bool) -> SummaryWriter:
+        """The summary line, the learning-rate schedule, wandb, signals, progress, a first checkpoint; returns the
+        run's TensorBoard writer."""
         args = self.args
         print_summary(args, self.dir, self.device, compiled, self.checkpoint)
         self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
@@ -1107,16 +999,11 @@ class Run:
                 "hyperparameters",
                 "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
             )
+            if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
+                self.save_checkpoint(0)
         self.stop = StopRequest(self.checkpoint_path)
         self.progress = Progress(args, self.num_iterations, self.global_step)
-        # the last finite state, restored if an iteration diverges; taken again after every iteration
-        self.last_finite = self.state()
-
-    def state(self) -> tuple:
-        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), self.global_step, self.iteration))
-
-    def stop_requested(self) -> bool:
-        return self.stop.requested
+        return self.writer
 
     def on_episode(self, kind: str, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way; kind: "charts" for a
@@ -1127,65 +1014,57 @@ class Run:
         if kind == "charts":
             if self.args.print_episodes:
                 self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-            self.progress.episode(episodic_return)
+            self.progress.returns.append(episodic_return)
 
-    def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch) -> bool:
-        """Checks the parameters and logs every iteration, checkpoints every checkpoint_every steps; True if
-        a signal asked the run to stop (its checkpoint is then saved)."""
+    def end_iteration(self, iteration: int) -> bool:
+        """Shows the progress and logs the SPS, checkpoints every checkpoint_every steps; True if a signal asked
+        the run to stop (its checkpoint is then saved)."""
         args, step, last = self.args, self.global_step, iteration == self.num_iterations
-        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
-            raise Diverged(f"non-finite parameters at iteration {iteration}")
         self.iteration = iteration
-        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
-        for name, value in stats.items():
-            self.writer.add_scalar(f"losses/{name}", value.item(), step)
-        self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
-        for name, values in advantage_histograms(batch).items():
-            self.writer.add_histogram(f"histograms/{name}", values, step)
-        sps = self.progress.iteration(iteration, step, show=True)
+        stopping = self.stop.requested and not last
+        sps = self.progress.iteration(iteration, step)
         if sps is not None:
             self.writer.add_scalar("charts/SPS", sps, step)
-        stopping = self.stop.requested and not last
         if stopping or (
             args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
         ):
-            self.save_checkpoint(step, iteration)
+            self.save_checkpoint(iteration)
         if stopping:
-            self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            self.progress.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
                 f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
                 f"continue with --resume {self.dir}"
             )
-        self.last_finite = self.state()
         return stopping
 
-    def save_checkpoint(self, global_step: int, iteration: int) -> None:
-        env_stats = env_statistics(self.envs, self.args)
-        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, self.args, global_step, iteration)
+    def save_checkpoint(self, iteration: int) -> None:
+        """The training checkpoint, if the parameters are finite (Diverged if not: the last one stays)."""
+        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
+            raise Diverged(f"non-finite parameters at iteration {iteration}")
+        save_checkpoint(
+            self.checkpoint_path, self.agent, self.optimizer, self.envs, self.args, self.global_step, iteration
+        )
 
     @contextlib.contextmanager
     def guard(self):
-        """Around the training loop: a Diverged saves the last finite state as the checkpoint; the progress,
-        the writer and the envs are closed however the loop ends."""
+        """Around the training loop: a Diverged names the last checkpoint, which holds finite parameters; the
+        progress, the writer and the envs are closed however the loop ends."""
         try:
             yield
-            self.env_stats = env_statistics(self.envs, self.args)
         except Diverged as e:
-            agent_state, optimizer_state, global_step, iteration = self.last_finite
-            self.agent.load_state_dict(agent_state)
-            self.optimizer.load_state_dict(optimizer_state)
-            self.save_checkpoint(global_step, iteration)
-            raise Diverged(f"{e}; the last finite state is saved to {self.checkpoint_path}") from None
+            kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
+            raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
         finally:
-            self.progress.close()
+            self.progress.bar.close()
             self.writer.close()
-            close_envs(self.envs, self.test_envs)
+            for vector_env in self.all_envs:
+                vector_env.close()
 
     def finish(self) -> None:
         """The end of a finished run: model.pt with --save-model, and a line that says where everything went."""
         args, step = self.args, self.global_step
         if args.save_model:
-            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.envs, args, step)
             print(f"model saved to {self.dir / 'model.pt'}")
         # the last line: its steps, its mean return, and what it left where
         returns = self.progress.returns
@@ -1194,19 +1073,12 @@ class Run:
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
 
-def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
-    """loss_and_gradient, compiled unless --no-compile; uncompiled, with a warning, where the toolchain is
-    missing (a C++ compiler on the CPU, checked here; on CUDA, Triton's C compiler and Python's headers, which
-    fail the first call). stop_requested(): Ctrl-C reaches the compiler's processes too, and is no failure."""
+def compile_gradient(args: Args):
+    """loss_and_gradient, compiled with torch.compile unless --no-compile: the loss, the backward pass and the
+    clipping in one graph (the optimiser's step stays out: torch.optim breaks a graph). Where the first call fails
+    (torch.compile needs a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and
+    loss_and_gradient uncompiled from then on."""
     if not args.compile:
-        return loss_and_gradient
-    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
-    if device.type == "cpu" and shutil.which(compiler) is None:
-        print(
-            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
-            "(install it, or pass --no-compile)",
-            file=sys.stderr,
-        )
         return loss_and_gradient
     import torch._inductor.config
 
@@ -1214,21 +1086,18 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
-    compiled = torch.compile(loss_and_gradient, dynamic=False)
+    compiled, tried = torch.compile(loss_and_gradient, dynamic=False), False
 
     def gradient_fn(*inputs, **kwargs):
-        nonlocal compiled
+        nonlocal compiled, tried
+        if tried:
+            return compiled(*inputs, **kwargs)
+        tried = True
         try:
             return compiled(*inputs, **kwargs)
-        except torch._dynamo.exc.BackendCompilerFailed as e:
-            why = str(e).strip().splitlines()[0][:200]
-            print(
-                "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"
-                if stop_requested()
-                else f"warning: torch.compile failed ({why}); running uncompiled (it needs a C compiler and Python's "
-                "headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
-                file=sys.stderr,
-            )
+        except Exception as e:
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            print(f"warning: torch.compile failed ({why}); running uncompiled (or pass --no-compile)", file=sys.stderr)
             compiled = loss_and_gradient
             return compiled(*inputs, **kwargs)
 
@@ -1237,8 +1106,7 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
     """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU; the run then
-    restores the last state it found finite."""
+    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])

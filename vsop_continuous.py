@@ -1,3 +1,14 @@
+# /// script
+# requires-python = ">=3.11"
+# dependencies = [
+#     "torch>=2.4",
+#     "numpy>=2",
+#     "gymnasium[mujoco]>=1.1",
+#     "tyro>=0.8",
+#     "tensorboard>=2.10",
+#     "tqdm>=4.60",
+# ]
+# ///
 """VSOP for continuous actions (Gymnasium MuJoCo).
 
 "ReLU to the Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages",
@@ -18,23 +29,19 @@ Usage:
 
 import collections
 import contextlib
-import copy
 import dataclasses
 import datetime
-import difflib
 import functools
 import importlib.util
 import math
 import multiprocessing
 import os
 import random
-import shutil
+import re
 import signal
 import sys
 import time
 import tomllib
-import types
-import typing
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +58,8 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 SCRIPT = Path(__file__).stem
+# what a checkpoint names: the algorithm, not the file (a renamed copy still reads its runs)
+ALGORITHM = "vsop_continuous"
 
 
 @dataclass
@@ -62,7 +71,7 @@ class Args:
     seed: int = 1
     """seed of the experiment"""
     config: str | None = None
-    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    """a TOML file of Args fields (the project's configs/ holds the paper's); flags on the command line override it"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
@@ -70,7 +79,7 @@ class Args:
     torch_threads: int = 1
     """CPU threads for torch; one is fastest for these small networks"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (10 to 30 s at the start; README: when it pays on a CPU)"""
+    """compile the loss and its gradient with torch.compile (10 to 30 s at start-up, repaid over a longer run)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -103,7 +112,7 @@ class Args:
 
     # Algorithm (defaults: the paper's Table 3, VSOP column)
     env_id: str = "HalfCheetah-v4"
-    """the id of the environment"""
+    """the id of the environment; an env of your own: module:EnvName-v0 (importing module registers it)"""
     total_timesteps: int = 3_000_000
     """total timesteps of the experiment"""
     learning_rate: float = 2e-4
@@ -453,10 +462,10 @@ def rollout_and_advantages(
     With Thompson sampling the actor stays in training mode, so each step acts under a freshly sampled
     dropout mask, i.e. a fresh sample of the policy from the posterior.
     """
-    agent.train(args.thompson)
+    agent.train(args.thompson)  # Thompson sampling: dropout stays on while acting
     # one power iteration per normalised layer for the whole rollout and its value samples
     with torch.inference_mode(), fixed_spectral_norm(agent):
-        # the actor's dropout masks of every step, drawn at once
+        # the actor's dropout masks of every step, drawn at once: step t acts with the t-th sampled network
         with presampled_masks(agent.actor_mean, args.num_steps, device):
             batch, next_obs = collect_rollout(agent, envs, next_obs, args, device, on_episode)
         batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))
@@ -474,16 +483,15 @@ def minibatch_loss(
 
 
 def loss_and_gradient(agent: Agent, *minibatch, args: Args) -> tuple[torch.Tensor, ...]:
-    """minibatch_loss(agent, *minibatch, args) and its gradient, clipped to a global norm of max_grad_norm and
-    left in the parameters' .grad for the optimiser's step: the part of the update that --compile compiles, the
-    backward pass included (the step is not: torch.optim breaks a compiled graph there). Returns the loss and the
-    rest of what minibatch_loss returns, detached, and the norm of the gradient before clipping."""
+    """The minibatch step but the optimiser's: minibatch_loss(agent, *minibatch, args), optimizer.zero_grad(),
+    loss.backward() and the gradient clipped to a global norm of max_grad_norm. --compile compiles it as one
+    graph, the backward pass included; torch.optim's step would break the graph, so update takes it right after.
+    Returns the loss and the rest of what minibatch_loss returns, detached, and the gradient's norm before clipping."""
     loss, *stats = minibatch_loss(agent, *minibatch, args)
-    params = list(agent.parameters())
-    for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+    for p in agent.parameters():  # optimizer.zero_grad(), which torch.compile does not trace
         p.grad = None
     loss.backward()
-    grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
     return loss.detach(), *(stat.detach() for stat in stats), grad_norm
 
 
@@ -497,8 +505,8 @@ def update(
 ) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
-    gradient_fn is loss_and_gradient or its compiled version (compile_gradient). Returns the statistics logged
-    as losses/.
+    gradient_fn is loss_and_gradient or its compiled version (compile_gradient). Returns the statistics that
+    main logs as losses/: to log one more, add an entry to this dict.
     """
     agent.train()
     device = batch.obs.device
@@ -518,6 +526,7 @@ def update(
             mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
                 t[start : start + minibatch_size] for t in shuffled
             )
+            # the loss, zero_grad, backward and clipping (loss_and_gradient), then the optimiser's step
             loss, pg_loss, v_loss, entropy_loss, logprob, grad_norm = gradient_fn(
                 agent, mb_obs, mb_actions, mb_advantages, mb_returns, args=args
             )
@@ -547,13 +556,13 @@ def main(args: Args) -> int:
     obs_dim, act_dim = gym.spaces.flatdim(envs.single_observation_space), gym.spaces.flatdim(envs.single_action_space)
     agent = Agent(obs_dim, act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    gradient_fn = compile_gradient(args, run.device, run.stop_requested)
+    gradient_fn = compile_gradient(args)
     if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
         return 0
-    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signal handlers, progress
+    writer = run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, signal handlers, progress
 
     next_obs, _ = envs.reset(seed=args.seed + run.iteration)
-    with run.guard():  # on divergence, saves the last finite state; closes the envs and the logs
+    with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
                 for group in optimizer.param_groups:
@@ -561,19 +570,24 @@ def main(args: Args) -> int:
             batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, run.device, run.on_episode)
             run.global_step += run.batch_size
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
-            if run.end_iteration(iteration, stats, batch):  # logs and checkpoints; True on a stop signal
+            if run.log_now(iteration):  # every log_every steps: reading the statistics makes a GPU wait
+                step = run.global_step
+                writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step)
+                for name, value in stats.items():
+                    writer.add_scalar(f"losses/{name}", value, step)
+                writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+                for name, values in advantage_histograms(batch).items():
+                    writer.add_histogram(f"histograms/{name}", values, step)
+            if run.end_iteration(iteration):  # progress and checkpoints; True on a stop signal
                 return EXIT_STOPPED
     run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
     return 0
 
 
 # ==================================================================================================
-# Plumbing: configuration, validation, environments, checkpoints, signals, progress, evaluation.
-# The same in every script of the family (tests/test_script_family.py keeps it so).
+# Plumbing: configuration, environments, checkpoints, signals, progress, evaluation. The same in every
+# script of the family (in the project this file comes from, tests/test_script_family.py keeps it so).
 # ==================================================================================================
-
-
-# ---------------------------------------------------------------- errors
 
 
 class UsageError(Exception):
@@ -587,103 +601,60 @@ class Diverged(Exception):
 # the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
 # try again later); a finished run exits 0, so a grid runner knows which runs to resume
 EXIT_STOPPED = 75
+CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes", "capture_video")
 
 
 # ---------------------------------------------------------------- configuration
 
 
-def load_config(path: str) -> dict:
-    """Read a TOML file of Args fields, checking every key and the type of every value."""
-    try:
-        with open(path, "rb") as f:
-            values = tomllib.load(f)
-    except FileNotFoundError:
-        raise UsageError(f"config file not found: {path}") from None
-    except OSError as e:
-        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise UsageError(f"malformed config file {path}: {e}") from None
-    fields = {f.name: f for f in dataclasses.fields(Args)}
-    hints = typing.get_type_hints(Args)
-    for key, value in values.items():
-        if key not in fields or key == "config":
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
-        if not _has_type(value, hints[key]):
-            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
-        if hints[key] is float:  # TOML writes 2048 for 2048.0
-            values[key] = float(value)
-    return values
-
-
-def _has_type(value, hint) -> bool:
-    if typing.get_origin(hint) is Literal:
-        return value in typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, hint)
-
-
-def _type_name(hint) -> str:
-    if typing.get_origin(hint) is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(hint))
-    return getattr(hint, "__name__", str(hint))
-
-
-# settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes", "capture_video")
-
-
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. A new run
-    with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes."""
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
+    keys become flags before the user's own, so that tyro checks them; a new run with --config takes the file's
+    name as its default exp name; --eval-only defaults to 10 episodes."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
     if args.resume is not None:
         saved = load_checkpoint(args.resume)[1]["args"]
         known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
         defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    elif args.config is not None:
-        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
-    if args.config is not None:
-        defaults = dataclasses.replace(defaults, **load_config(args.config))
     if args.eval_only:
         defaults = dataclasses.replace(defaults, eval_episodes=10)
-    if defaults != Args():
-        args = tyro.cli(Args, args=argv, default=defaults)
-    if args.resume is not None and not args.eval_only:
-        dropped = [
-            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
-            for k, v in saved.items()
-            if k in ("eval_episodes", "capture_video") and v and v != getattr(args, k)
-        ]
-        if dropped:
-            print(
-                f"note: the run was started with {' '.join(dropped)}, which --resume does not carry over "
-                "(a setting of each invocation); give it again to keep it",
-                file=sys.stderr,
-            )
-    if "--cuda" in (sys.argv[1:] if argv is None else argv) and not torch.cuda.is_available():
+    if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
-    return args
+    preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
+    if not preset and defaults == Args():
+        return args
+    try:
+        return tyro.cli(Args, args=preset + argv, default=defaults)
+    except SystemExit as e:
+        if e.code:
+            print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
+        raise
+
+
+def config_flags(path: str, new_run: bool) -> list[str]:
+    """The keys of a TOML file of Args fields as command-line flags: `key = value` is --key value, and a boolean
+    is --key or --no-key."""
+    try:
+        with open(path, "rb") as f:
+            values = tomllib.load(f)
+    except OSError as e:
+        raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"malformed config file {path}: {e}") from None
+    flags = ["--exp-name", Path(path).stem] if new_run else []
+    for key, value in values.items():
+        name = key.replace("_", "-")
+        flags += [f"--{name}" if value else f"--no-{name}"] if isinstance(value, bool) else [f"--{name}", str(value)]
+    return flags
 
 
 def validate_args(args: Args) -> None:
     """Reject settings that cannot train, before anything is built; the env id first."""
-    register_minatar(args.env_id)
-    env_id = args.env_id.split(":")[-1]  # "module:Env-v0" registers its env on import
-    if ":" not in args.env_id and env_id not in gym.registry:
-        if importlib.util.find_spec("minatar") and not any(key.startswith("MinAtar/") for key in gym.registry):
-            register_minatar("MinAtar/")  # offer its ids too (Breakout-v1: MinAtar/Breakout-v1)
-        # only ids that can be made here: the registry also holds ids whose env has moved out (Hopper-v3)
-        close = [c for c in difflib.get_close_matches(env_id, gym.registry.keys(), n=10) if fits_this_script(c)][:3]
-        hint = f"; did you mean {', '.join(close)}?" if close else ""
-        raise UsageError(f"unknown environment id {args.env_id!r}{hint}")
+    env_spaces(args.env_id)
     positive = "total_timesteps num_envs num_steps num_minibatches update_epochs width torch_threads log_every"
     require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
     require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
@@ -702,7 +673,9 @@ def validate_args(args: Args) -> None:
     if args.eval_only and not args.eval_episodes:
         raise UsageError("--eval-only needs --eval-episodes N with N > 0")
     if args.track and importlib.util.find_spec("wandb") is None:
-        raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
+        raise UsageError("--track needs wandb: pip install wandb")
+    if args.capture_video and importlib.util.find_spec("moviepy") is None:
+        raise UsageError("--capture-video needs moviepy: pip install moviepy")
     validate_algorithm_args(args)
 
 
@@ -760,63 +733,23 @@ def make_envs(
     leaves = spaces[0].spaces.values() if isinstance(spaces[0], gym.spaces.Dict) else [spaces[0]]
     if not all(isinstance(leaf, gym.spaces.Box) for leaf in leaves):  # a Dict of Boxes is flattened into a Box
         raise UsageError(f"{args.env_id} has a {type(spaces[0]).__name__} observation space; {SCRIPT} needs a Box")
-    if video_dir:
-        check_rendering(args.env_id)
     thunks = [make_env(args.env_id, i, args, video_dir, evaluation) for i in range(num_envs)]
     vector_env = gym.vector.AsyncVectorEnv if args.async_envs else gym.vector.SyncVectorEnv
     # copy=False: each observation is copied into the rollout buffer at once, a defensive copy is wasted work
     return vector_env(thunks, autoreset_mode=AutoresetMode.SAME_STEP, copy=False)
 
 
-def register_minatar(env_id: str) -> None:
-    """Make the minatar package's ids (MinAtar/Breakout-v1, ...) known if env_id is one: the package registers
-    them when asked, not on import, and importing it takes seconds, so only then."""
-    if not env_id.startswith("MinAtar/") or env_id in gym.registry:
-        return
-    if importlib.util.find_spec("minatar") is None:
-        raise UsageError(
-            f"{env_id} needs the minatar package: pip install minatar (with uv: uv run --extra minatar ...)"
-        )
-    import minatar.gym
-
-    minatar.gym.register_envs()
-
-
 def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
-    """The observation and action spaces of env_id, read from an env made for it and closed."""
-    register_minatar(env_id)  # load_policy's run may be the first use of the id in this process
+    """The observation and action spaces of env_id, read from an env made for it and closed; an id that cannot be
+    made (unknown, or a package missing) is a UsageError with Gymnasium's own message."""
     quiet_library_notices()
     try:
         probe = gym.make(env_id)
-    except Exception as e:  # a missing package, a bad MUJOCO_GL, ...
+    except Exception as e:
         raise UsageError(f"cannot make environment {env_id!r}: {type(e).__name__}: {e}") from None
     spaces = probe.observation_space, probe.action_space
     probe.close()
     return spaces
-
-
-def fits_this_script(env_id: str) -> bool:
-    """Whether env_id can be made here and has the Box action space of these scripts."""
-    try:
-        return isinstance(env_spaces(env_id)[1], gym.spaces.Box)
-    except UsageError:
-        return False
-
-
-def network_mismatch(args: Args, saved: dict) -> str:
-    """What differs between a run's saved arguments and these, for the error of a network that does not load."""
-    if saved["env_id"] != args.env_id:
-        sizes = {}
-        for env_id in (saved["env_id"], args.env_id):
-            obs_space, action_space = env_spaces(env_id)
-            sizes[env_id] = f"observations {gym.spaces.flatdim(obs_space)}, actions {gym.spaces.flatdim(action_space)}"
-        return f"the run's {saved['env_id']} has {sizes[saved['env_id']]}; {args.env_id} has {sizes[args.env_id]}"
-    changed = [
-        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
-        for k, v in saved.items()
-        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
-    ]
-    return "changed: " + ", ".join(changed)
 
 
 def quiet_library_notices() -> None:
@@ -832,26 +765,6 @@ def quiet_library_notices() -> None:
             print(f"WARNING: {message}", file=sys.stderr)
 
     mujoco.set_mju_user_warning(on_warning)
-
-
-def check_rendering(env_id: str) -> None:
-    """Render one frame now, so that a missing renderer is an error before training, not after it."""
-    if importlib.util.find_spec("moviepy") is None:
-        raise UsageError("--capture-video needs moviepy: pip install moviepy")
-    # torch's optimisers load triton lazily; its LLVM must be loaded before Mesa's EGL loads its own LLVM,
-    # or the process crashes when the optimiser is built
-    import torch._dynamo  # noqa: F401
-
-    try:
-        env = gym.make(env_id, render_mode="rgb_array")
-        env.reset(seed=0)
-        env.render()
-        env.close()
-    except Exception as e:
-        raise UsageError(
-            f"cannot render {env_id} with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-            f"({type(e).__name__}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
-        ) from None
 
 
 # ---------------------------------------------------------------- checkpoints
@@ -887,7 +800,8 @@ def save_checkpoint(
     """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
     statistics of every env (env_statistics). With optimizer=None, a model.pt: the policy alone, to evaluate."""
     state = {
-        "script": SCRIPT,
+        "version": CHECKPOINT_VERSION,
+        "algorithm": ALGORITHM,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
         "env_statistics": env_stats,
@@ -908,10 +822,10 @@ def save_checkpoint(
 
 
 def restore_checkpoint(
-    state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: gym.vector.VectorEnv
+    state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: gym.vector.VectorEnv, path: str
 ) -> None:
     """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
-    agent.load_state_dict(state["agent"])
+    load_network(agent, state, path)
     set_env_statistics(envs, state["env_statistics"])
     if optimizer is not None:
         optimizer.load_state_dict(state["optimizer"])
@@ -919,26 +833,21 @@ def restore_checkpoint(
         np.random.set_state(state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
         if torch.cuda.is_initialized():  # the run uses a GPU
-            restore_cuda_rng(state["rng"])
+            if state["rng"]["cuda"] is not None:
+                torch.cuda.set_rng_state(state["rng"]["cuda"])
+            else:  # saved on the CPU: a seed drawn from its CPU state (the run's seed would replay its first numbers)
+                cpu = torch.Generator().set_state(state["rng"]["torch"])
+                torch.cuda.manual_seed(int(torch.randint(2**63 - 1, (), generator=cpu)))
 
 
-def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
-    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's).
-    Earlier versions saved one state per visible GPU, of which the run used the first."""
-    saved = rng["cuda"]
-    if isinstance(saved, list):
-        saved = saved[0] if saved else None
-    if saved is not None:
-        torch.cuda.set_rng_state(saved)
-    else:
-        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
-
-
-def seed_from_state(cpu_state: torch.Tensor) -> int:
-    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
-    CPU generator is left as it is."""
-    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
+def load_network(agent: Agent, state: dict, path: str) -> None:
+    """The saved network into agent; one that does not fit this script's (edited code, another env) is a
+    UsageError with torch's lines, which name the parameters and their shapes."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except RuntimeError as e:
+        details = "; ".join(line.strip() for line in str(e).splitlines()[1:])
+        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -952,9 +861,13 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         state = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
-    if not isinstance(state, dict) or state.get("script") != SCRIPT:
-        other = state.get("script") if isinstance(state, dict) else None
-        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    version = state.get("version") if isinstance(state, dict) else None
+    if version != CHECKPOINT_VERSION:
+        raise UsageError(
+            f"--resume {path}: a checkpoint of format version {version}; this script reads version {CHECKPOINT_VERSION}"
+        )
+    if state["algorithm"] != ALGORITHM:
+        raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state
 
 
@@ -972,9 +885,9 @@ def select_device(args: Args) -> torch.device:
 
 
 def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; a "/" of the env id is
-    "_" (MinAtar_Breakout-v1__...), so that every run folder sits in runs/ itself."""
-    env_id, stamp = args.env_id.replace("/", "_"), int(time.time())
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; the characters of the env id
+    that file systems or scp mishandle ("/" of MinAtar/Breakout-v1, ":" of module:Env-v0) are "_"."""
+    env_id, stamp = re.sub(r"[^\w.-]", "_", args.env_id), int(time.time())
     while Path("runs", f"{env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
         stamp += 1
     return f"{env_id}__{args.exp_name}__{args.seed}__{stamp}"
@@ -1014,22 +927,14 @@ class StopRequest:
 
 
 class Progress:
-    """A progress bar on a terminal (--progress), plain lines otherwise; also measures the SPS, from the end of
-    the first iteration of this invocation on: that iteration includes torch.compile's compilation."""
+    """tqdm's bar on a terminal (--progress), a plain line otherwise; also measures the SPS, from the end of the
+    first iteration of this invocation on: that iteration includes torch.compile's compilation."""
 
     def __init__(self, args: Args, num_iterations: int, global_step: int):
         self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
         self.returns = collections.deque(maxlen=20)
-        self.start, self.announced = None, False  # (time, global_step) at the end of the first iteration
-        self.bar = tqdm(
-            total=self.total_steps,
-            initial=global_step,
-            unit="step",
-            dynamic_ncols=True,
-            file=sys.stdout,
-            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
-            disable=not args.progress,
-        )
+        self.start = None  # (time, global_step) at the end of the first iteration
+        self.bar = tqdm(total=self.total_steps, initial=global_step, unit="step", disable=not args.progress)
 
     def print(self, message: str) -> None:
         if self.bar.disable:
@@ -1037,34 +942,24 @@ class Progress:
         else:
             self.bar.write(message)
 
-    def episode(self, episodic_return: float) -> None:
-        self.returns.append(episodic_return)
-
     def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
         """The end of an iteration, shown if show; returns the SPS so far if shown (None at the first one)."""
         if self.start is None:
             self.start = (time.time(), global_step)
         if not show:
             return None
-        sps, eta, left = None, "n/a", self.total_steps - global_step
-        if global_step > self.start[1]:
-            sps = int((global_step - self.start[1]) / (time.time() - self.start[0]))
-            eta = str(datetime.timedelta(seconds=left // max(sps, 1)))
-            if not self.announced and left > 0:
-                self.announced = True
-                self.print(f"{sps} SPS: about {eta} for the remaining {left:,} steps")
+        elapsed, steps = time.time() - self.start[0], global_step - self.start[1]
+        sps = int(steps / elapsed) if steps else None
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         self.bar.update(global_step - self.bar.n)
-        self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        self.bar.set_postfix_str(f"mean_return={mean_return}")
         if self.bar.disable:
+            eta = datetime.timedelta(seconds=(self.total_steps - global_step) // sps) if sps else "n/a"
             self.print(
                 f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
                 f"mean_return(last 20)={mean_return}, ETA={eta}"
             )
         return sps
-
-    def close(self) -> None:
-        self.bar.close()
 
 
 def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
@@ -1090,9 +985,6 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
     )
     if checkpoint is not None:
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
-        if checkpoint["args"]["total_timesteps"] != args.total_timesteps:
-            saved = checkpoint["args"]["total_timesteps"]
-            print(f"note: --total-timesteps {args.total_timesteps:,} replaces the run's {saved:,}")
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
@@ -1114,6 +1006,46 @@ def explained_variance(batch: Batch) -> float:
     """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
     var_returns = np.var(batch.returns)
     return np.nan if var_returns == 0 else float(1 - np.var(batch.returns - batch.values) / var_returns)
+
+
+def compile_gradient(args: Args):
+    """loss_and_gradient, compiled with torch.compile unless --no-compile: the loss, the backward pass and the
+    clipping in one graph (the optimiser's step stays out: torch.optim breaks a graph). Where the first call fails
+    (torch.compile needs a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and
+    loss_and_gradient uncompiled from then on."""
+    if not args.compile:
+        return loss_and_gradient
+    import torch._inductor.config
+
+    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
+    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    torch._inductor.config.fallback_random = True
+    torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
+    compiled, tried = torch.compile(loss_and_gradient, dynamic=False), False
+
+    def gradient_fn(*inputs, **kwargs):
+        nonlocal compiled, tried
+        if tried:
+            return compiled(*inputs, **kwargs)
+        tried = True
+        try:
+            return compiled(*inputs, **kwargs)
+        except Exception as e:
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            print(f"warning: torch.compile failed ({why}); running uncompiled (or pass --no-compile)", file=sys.stderr)
+            compiled = loss_and_gradient
+            return compiled(*inputs, **kwargs)
+
+    return gradient_fn
+
+
+def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
+    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
+    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU."""
+    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
+    if not finite.all():
+        first = int((~finite.all(0)).nonzero()[0])
+        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
 # ---------------------------------------------------------------- evaluation
@@ -1142,14 +1074,14 @@ class Policy:
 
 
 def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
-    refused with the error of the command line, as a UsageError)."""
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another algorithm, or
+    of a network that does not fit, is refused with the error of the command line, as a UsageError)."""
     _, state = load_checkpoint(path)
     known = {f.name for f in dataclasses.fields(Args)}
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
     obs_space, action_space = env_spaces(args.env_id)
     agent = Agent(gym.spaces.flatdim(obs_space), gym.spaces.flatdim(action_space), args).to(device)
-    agent.load_state_dict(state["agent"])
+    load_network(agent, state, path)
     return Policy(agent, args, state["env_statistics"], torch.device(device))
 
 
@@ -1183,7 +1115,7 @@ def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> lis
 
 class Run:
     """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
-    it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
+    it resumes, the seeds and device, its checkpoints, signals, progress and its end."""
 
     def __init__(self, args: Args):
         validate_args(args)
@@ -1212,8 +1144,6 @@ class Run:
         self.train_video_dir = None  # where training env 0 records (gymnasium's capped-cubic schedule)
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
-            if not torch.cuda.is_available():
-                print("warning: without a GPU, MuJoCo renders in software (about 0.1 s a frame)", file=sys.stderr)
             if not args.eval_only:
                 self.train_video_dir = new_video_dir(self.dir.name, "train", self.global_step)
 
@@ -1225,13 +1155,10 @@ class Run:
             return True
         args, checkpoint = self.args, self.checkpoint
         try:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-        except (RuntimeError, ValueError):  # from load_state_dict
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
+        except UsageError:
             envs.close()
-            mismatch = network_mismatch(args, checkpoint["args"])
-            raise UsageError(
-                f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
-            ) from None
+            raise
         if args.eval_only:
             envs.close()
             evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
@@ -1242,8 +1169,9 @@ class Run:
             return False
         return True
 
-    def start(self, compiled: bool) -> None:
-        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
+    def start(self, compiled: bool) -> SummaryWriter:
+        """The summary line, the learning-rate schedule, wandb, signals, progress, a first checkpoint; returns the
+        run's TensorBoard writer."""
         args = self.args
         print_summary(args, self.dir, self.device, compiled, self.checkpoint)
         if self.train_video_dir is not None:
@@ -1269,16 +1197,11 @@ class Run:
                 "hyperparameters",
                 "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
             )
+            if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
+                self.save_checkpoint(0, 0, env_statistics(self.envs, args))
         self.stop = StopRequest(self.checkpoint_path)
         self.progress = Progress(args, self.num_iterations, self.global_step)
-        # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
-        self.last_finite = self.state(self.global_step, self.iteration)
-
-    def state(self, global_step: int, iteration: int) -> tuple:
-        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), global_step, iteration))
-
-    def stop_requested(self) -> bool:
-        return self.stop.requested
+        return self.writer
 
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way."""
@@ -1289,66 +1212,58 @@ class Run:
             self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
         self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
         self.writer.add_scalar("charts/episodic_length", length, episode_step)
-        self.progress.episode(episodic_return)
+        self.progress.returns.append(episodic_return)
 
-    def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch) -> bool:
-        """Logs and checks the parameters every log_every steps, checkpoints every checkpoint_every steps;
+    def log_now(self, iteration: int) -> bool:
+        """Whether the iteration that just ended logs its statistics: every log_every steps, the last one, and one
+        that a signal stops; not every iteration, which would cost more than the iteration itself for short
+        rollouts (A3C's are 5 steps)."""
+        return (
+            iteration == self.num_iterations
+            or self.stop.requested
+            or crossed_multiple(self.args.log_every, self.global_step, self.batch_size)
+        )
+
+    def end_iteration(self, iteration: int) -> bool:
+        """Shows the progress and logs the SPS when the iteration logs, checkpoints every checkpoint_every steps;
         True if a signal asked the run to stop (its checkpoint is then saved)."""
         args, step, last = self.args, self.global_step, iteration == self.num_iterations
         self.iteration = iteration
         stopping = self.stop.requested and not last
-        # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
-        # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
-        log_now = stopping or last or crossed_multiple(args.log_every, step, self.batch_size)
-        sps = self.progress.iteration(iteration, step, show=log_now)
-        if log_now:
-            lr, stats = self.optimizer.param_groups[0]["lr"], {name: value.item() for name, value in stats.items()}
-            self.log(iteration, step, lr, stats, explained_variance(batch), advantage_histograms(batch), sps)
+        sps = self.progress.iteration(iteration, step, show=self.log_now(iteration))
+        if sps is not None:
+            self.writer.add_scalar("charts/SPS", sps, step)
         if stopping or (
             args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
         ):
-            self.save_checkpoint(step, iteration)
+            self.save_checkpoint(step, iteration, env_statistics(self.envs, args))
         if stopping:
-            self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            self.progress.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
                 f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
                 f"continue with --resume {self.dir}"
             )
         return stopping
 
-    def log(self, iteration: int, step: int, lr: float, stats: dict, explained: float, histograms: dict, sps) -> None:
-        """Check the parameters (Diverged if one is not finite), keep them as the last finite state, and log."""
+    def save_checkpoint(self, global_step: int, iteration: int, env_stats: dict) -> None:
+        """The training checkpoint, if the parameters are finite (Diverged if not: the last one stays)."""
         if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
             raise Diverged(f"non-finite parameters at iteration {iteration}")
-        self.last_finite = self.state(step, iteration)
-        self.writer.add_scalar("charts/learning_rate", lr, step)
-        for name, value in stats.items():
-            self.writer.add_scalar(f"losses/{name}", value, step)
-        self.writer.add_scalar("losses/explained_variance", explained, step)
-        for name, values in histograms.items():
-            self.writer.add_histogram(f"histograms/{name}", values, step)
-        if sps is not None:
-            self.writer.add_scalar("charts/SPS", sps, step)
-
-    def save_checkpoint(self, global_step: int, iteration: int) -> None:
-        env_stats = env_statistics(self.envs, self.args)
         save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, self.args, global_step, iteration)
 
     @contextlib.contextmanager
     def guard(self):
-        """Around the training loop: a Diverged saves the last finite state as the checkpoint; the progress,
-        the writer and the envs are closed however the loop ends."""
+        """Around the training loop: a Diverged names the last checkpoint, which holds finite parameters; the
+        progress, the writer and the envs are closed however the loop ends."""
         try:
             yield
-            self.env_stats = env_statistics(self.envs, self.args)
+            if not self.envs.closed:  # asynchronous workers (A3C) step envs of their own
+                self.env_stats = env_statistics(self.envs, self.args)
         except Diverged as e:
-            agent_state, optimizer_state, global_step, iteration = self.last_finite
-            self.agent.load_state_dict(agent_state)
-            self.optimizer.load_state_dict(optimizer_state)
-            self.save_checkpoint(global_step, iteration)
-            raise Diverged(f"{e}; the last finite state is saved to {self.checkpoint_path}") from None
+            kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
+            raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
         finally:
-            self.progress.close()
+            self.progress.bar.close()
             self.writer.close()
             self.envs.close()
 
@@ -1366,57 +1281,6 @@ class Run:
         mean = f"{np.mean(returns):.1f}" if returns else "n/a"
         kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
-
-
-def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
-    """loss_and_gradient, compiled unless --no-compile; uncompiled, with a warning, where the toolchain is
-    missing (a C++ compiler on the CPU, checked here; on CUDA, Triton's C compiler and Python's headers, which
-    fail the first call). stop_requested(): Ctrl-C reaches the compiler's processes too, and is no failure."""
-    if not args.compile:
-        return loss_and_gradient
-    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
-    if device.type == "cpu" and shutil.which(compiler) is None:
-        print(
-            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
-            "(install it, or pass --no-compile)",
-            file=sys.stderr,
-        )
-        return loss_and_gradient
-    import torch._inductor.config
-
-    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
-    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
-    torch._inductor.config.fallback_random = True
-    torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
-    compiled = torch.compile(loss_and_gradient, dynamic=False)
-
-    def gradient_fn(*inputs, **kwargs):
-        nonlocal compiled
-        try:
-            return compiled(*inputs, **kwargs)
-        except torch._dynamo.exc.BackendCompilerFailed as e:
-            why = str(e).strip().splitlines()[0][:200]
-            print(
-                "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"
-                if stop_requested()
-                else f"warning: torch.compile failed ({why}); running uncompiled (it needs a C compiler and Python's "
-                "headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
-                file=sys.stderr,
-            )
-            compiled = loss_and_gradient
-            return compiled(*inputs, **kwargs)
-
-    return gradient_fn
-
-
-def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
-    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU; the run then
-    restores the last state it found finite."""
-    finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
-    if not finite.all():
-        first = int((~finite.all(0)).nonzero()[0])
-        raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
 if __name__ == "__main__":

@@ -1,3 +1,14 @@
+# /// script
+# requires-python = ">=3.11"
+# dependencies = [
+#     "torch>=2.4",
+#     "numpy>=2",
+#     "envpool>=1.2.5",
+#     "tyro>=0.8",
+#     "tensorboard>=2.10",
+#     "tqdm>=4.60",
+# ]
+# ///
 """VSOP on thousands of MuJoCo envs at once (EnvPool): the massively parallel regime of the paper's Table 6.
 
 "ReLU to the Rescue: Improve Your On-Policy Actor-Critic with Positive Advantages",
@@ -23,22 +34,17 @@ Usage:
 
 import collections
 import contextlib
-import copy
 import dataclasses
 import datetime
-import difflib
-import functools
 import importlib.util
 import math
 import os
 import random
-import shutil
+import re
 import signal
 import sys
 import time
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
@@ -52,6 +58,8 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 SCRIPT = Path(__file__).stem
+# what a checkpoint names: the algorithm, not the file (a renamed copy still reads its runs)
+ALGORITHM = "vsop_envpool"
 
 
 @dataclass
@@ -63,7 +71,7 @@ class Args:
     seed: int = 1
     """seed of the experiment"""
     config: str | None = None
-    """a TOML file of Args fields (see configs/); flags given on the command line override it"""
+    """a TOML file of Args fields (the project's configs/); flags given on the command line override it"""
     torch_deterministic: bool = True
     """if toggled, `torch.backends.cudnn.deterministic=True`"""
     cuda: bool = True
@@ -74,7 +82,7 @@ class Args:
     env_threads: Annotated[int, tyro.conf.arg(help_behavior_hint="(default: 0, one per core)")] = 0
     """EnvPool's worker threads; 0: one per core"""
     compile: bool = True
-    """compile the loss and its gradient with torch.compile (10 to 30 s at the start; README: when it pays on a CPU)"""
+    """compile the loss and its gradient with torch.compile (10 to 30 s at start-up, repaid over a longer run)"""
     track: bool = False
     """track the run with Weights and Biases"""
     wandb_project_name: str = "vsop"
@@ -490,16 +498,15 @@ def minibatch_loss(
 
 
 def loss_and_gradient(agent: Agent, *minibatch, args: Args) -> tuple[torch.Tensor, ...]:
-    """minibatch_loss(agent, *minibatch, args) and its gradient, clipped to a global norm of max_grad_norm and
-    left in the parameters' .grad for the optimiser's step: the part of the update that --compile compiles, the
-    backward pass included (the step is not: torch.optim breaks a compiled graph there). Returns the loss and the
-    rest of what minibatch_loss returns, detached, and the norm of the gradient before clipping."""
+    """The minibatch step but the optimiser's: minibatch_loss(agent, *minibatch, args), optimizer.zero_grad(),
+    loss.backward() and the gradient clipped to a global norm of max_grad_norm. --compile compiles it as one
+    graph, the backward pass included; torch.optim's step would break the graph, so update takes it right after.
+    Returns the loss and the rest of what minibatch_loss returns, detached, and the gradient's norm before clipping."""
     loss, *stats = minibatch_loss(agent, *minibatch, args)
-    params = list(agent.parameters())
-    for p in params:  # optimizer.zero_grad(set_to_none=True), without its per-call overhead
+    for p in agent.parameters():  # optimizer.zero_grad(), which torch.compile does not trace
         p.grad = None
     loss.backward()
-    grad_norm = nn.utils.clip_grad_norm_(params, args.max_grad_norm, foreach=True)
+    grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
     return loss.detach(), *(stat.detach() for stat in stats), grad_norm
 
 
@@ -513,8 +520,8 @@ def update(
 ) -> dict[str, torch.Tensor]:
     """update_epochs passes of minibatch SGD over the flattened batch; Diverged on a non-finite loss or gradient.
 
-    gradient_fn is loss_and_gradient or its compiled version (compile_gradient). Returns the statistics logged
-    as losses/.
+    gradient_fn is loss_and_gradient or its compiled version (compile_gradient). Returns the statistics that
+    main logs as losses/: to log one more, add an entry to this dict.
     """
     agent.train()
     device = batch.obs.device
@@ -534,6 +541,7 @@ def update(
             mb_obs, mb_actions, mb_advantages, mb_returns, mb_old_logprobs = (
                 t[start : start + minibatch_size] for t in shuffled
             )
+            # the loss, zero_grad, backward and clipping (loss_and_gradient), then the optimiser's step
             loss, pg_loss, v_loss, entropy_loss, logprob, grad_norm = gradient_fn(
                 agent, mb_obs, mb_actions, mb_advantages, mb_returns, args=args
             )
@@ -562,13 +570,13 @@ def main(args: Args) -> int:
     envs = make_envs(args, run.device, args.seed + run.iteration)  # a resumed run's envs: seeds of their own
     agent = Agent(envs.obs_dim, envs.act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
-    gradient_fn = compile_gradient(args, run.device, run.stop_requested)
+    gradient_fn = compile_gradient(args)
     if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
         return 0
-    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signal handlers, progress
+    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signals, progress, checkpoint 0
 
     envs.reset()
-    with run.guard():  # on divergence, saves the last finite state; closes the envs and the logs
+    with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
                 for group in optimizer.param_groups:
@@ -579,7 +587,11 @@ def main(args: Args) -> int:
             start = time.perf_counter()
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             timings["update"] = time.perf_counter() - start
-            if run.end_iteration(iteration, stats, batch, timings):  # logs and checkpoints; True on a stop signal
+            if run.log_now(iteration):  # every log_every steps, and at the end
+                for name, value in stats.items():
+                    run.writer.add_scalar(f"losses/{name}", value.item(), run.global_step)
+                run.log(batch, timings)  # the learning rate, explained variance, histograms, timings, SPS
+            if run.end_iteration():  # checkpoints; True on a stop signal
                 return EXIT_STOPPED
     run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
     return 0
@@ -587,7 +599,7 @@ def main(args: Args) -> int:
 
 # ==================================================================================================
 # Plumbing: configuration, validation, environments, checkpoints, signals, progress, evaluation.
-# The same in every script of the family (tests/test_script_family.py keeps it so).
+# The project's tests/test_script_family.py keeps it the same in every script of the family.
 # ==================================================================================================
 
 
@@ -605,52 +617,28 @@ class Diverged(Exception):
 # the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
 # try again later); a finished run exits 0, so a grid runner knows which runs to resume
 EXIT_STOPPED = 75
+# the format of the checkpoints this script writes, and the only one it reads
+CHECKPOINT_VERSION = 1
 
 
 # ---------------------------------------------------------------- configuration
 
 
-def load_config(path: str) -> dict:
-    """Read a TOML file of Args fields, checking every key and the type of every value."""
+def config_flags(path: str, new_run: bool) -> list[str]:
+    """The keys of a TOML file of Args fields as command-line flags: `key = value` is --key value, and a boolean
+    is --key or --no-key."""
     try:
         with open(path, "rb") as f:
             values = tomllib.load(f)
-    except FileNotFoundError:
-        raise UsageError(f"config file not found: {path}") from None
     except OSError as e:
         raise UsageError(f"cannot read config file {path}: {e.strerror}") from None
     except tomllib.TOMLDecodeError as e:
         raise UsageError(f"malformed config file {path}: {e}") from None
-    fields = {f.name: f for f in dataclasses.fields(Args)}
-    hints = typing.get_type_hints(Args)
+    flags = ["--exp-name", Path(path).stem] if new_run else []
     for key, value in values.items():
-        if key not in fields or key == "config":
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise UsageError(f"unknown key {key!r} in config file {path}{hint}")
-        if not _has_type(value, hints[key]):
-            raise UsageError(f"config file {path}: {key} = {value!r} is not of type {_type_name(hints[key])}")
-        if hints[key] is float:  # TOML writes 2048 for 2048.0
-            values[key] = float(value)
-    return values
-
-
-def _has_type(value, hint) -> bool:
-    if typing.get_origin(hint) is Literal:
-        return value in typing.get_args(hint)
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        return any(_has_type(value, h) for h in typing.get_args(hint) if h is not type(None))
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    return isinstance(value, hint)
-
-
-def _type_name(hint) -> str:
-    if typing.get_origin(hint) is Literal:
-        return " | ".join(repr(a) for a in typing.get_args(hint))
-    return getattr(hint, "__name__", str(hint))
+        name = key.replace("_", "-")
+        flags += [f"--{name}" if value else f"--no-{name}"] if isinstance(value, bool) else [f"--{name}", str(value)]
+    return flags
 
 
 # settings of this invocation, never taken over from the run being resumed
@@ -658,45 +646,35 @@ PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", 
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. A new run
-    with --config takes the file's name as its default exp name; --eval-only defaults to 10 episodes."""
+    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
+    keys become flags before the user's own, so that tyro checks them; a new run with --config takes the file's
+    name as its default exp name; --eval-only defaults to 10 episodes."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
     if args.resume is not None:
         saved = load_checkpoint(args.resume)[1]["args"]
         known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
         defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    elif args.config is not None:
-        defaults = dataclasses.replace(defaults, exp_name=Path(args.config).stem)
-    if args.config is not None:
-        defaults = dataclasses.replace(defaults, **load_config(args.config))
     if args.eval_only:
         defaults = dataclasses.replace(defaults, eval_episodes=10)
-    if defaults != Args():
-        args = tyro.cli(Args, args=argv, default=defaults)
-    if args.resume is not None and not args.eval_only:
-        dropped = [
-            f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}")
-            for k, v in saved.items()
-            if k == "eval_episodes" and v and v != getattr(args, k)
-        ]
-        if dropped:
-            print(
-                f"note: the run was started with {' '.join(dropped)}, which --resume does not carry over "
-                "(a setting of each invocation); give it again to keep it",
-                file=sys.stderr,
-            )
-    if "--cuda" in (sys.argv[1:] if argv is None else argv) and not torch.cuda.is_available():
+    if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
-    return args
+    preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
+    if not preset and defaults == Args():
+        return args
+    try:
+        return tyro.cli(Args, args=preset + argv, default=defaults)
+    except SystemExit as e:
+        if e.code:
+            print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
+        raise
 
 
 def validate_args(args: Args) -> None:
     """Reject settings that cannot train, before anything is built; the env id first."""
     if args.env_id not in MUJOCO_TASKS:
-        close = difflib.get_close_matches(args.env_id, MUJOCO_TASKS, n=3)
-        hint = f"did you mean {', '.join(close)}?" if close else f"one of {', '.join(MUJOCO_TASKS)}"
-        raise UsageError(f"{args.env_id!r} is not one of EnvPool's MuJoCo tasks; {hint}")
+        raise UsageError(f"{args.env_id!r} is not one of EnvPool's MuJoCo tasks: {', '.join(MUJOCO_TASKS)}")
     positive = "total_timesteps num_envs num_steps num_minibatches update_epochs width log_every"
     require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
     require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
@@ -729,18 +707,10 @@ def require(args: Args, names: str, ok, what: str) -> None:
 # ---------------------------------------------------------------- environments
 
 # EnvPool's Gymnasium MuJoCo tasks, the versions of the paper's MuJoCo experiments
-MUJOCO_TASKS = (
-    "Ant-v4",
-    "HalfCheetah-v4",
-    "Hopper-v4",
-    "Humanoid-v4",
-    "HumanoidStandup-v4",
-    "InvertedDoublePendulum-v4",
-    "InvertedPendulum-v4",
-    "Pusher-v4",
-    "Reacher-v4",
-    "Swimmer-v4",
-    "Walker2d-v4",
+MUJOCO_TASKS = tuple(
+    f"{name}-v4"
+    for name in "Ant HalfCheetah Hopper Humanoid HumanoidStandup InvertedDoublePendulum InvertedPendulum Pusher "
+    "Reacher Swimmer Walker2d".split()
 )
 
 
@@ -870,7 +840,7 @@ def cores() -> int:
 def env_threads(args: Args) -> int:
     """EnvPool's worker threads: --env-threads, or by default one per core. The rollout alternates between the
     forward pass and the envs' step, so the two never run at once, and each can have every core (measured on 2
-    cores, README "Threads")."""
+    cores: the project's README, "Threads")."""
     return args.env_threads or cores()
 
 
@@ -888,38 +858,13 @@ def task_spaces(env_id: str):
     return spec.observation_space, spec.action_space
 
 
-def network_mismatch(args: Args, saved: dict) -> str:
-    """What differs between a run's saved arguments and these, for the error of a network that does not load."""
-    if saved["env_id"] != args.env_id:
-        sizes = {}
-        for env_id in (saved["env_id"], args.env_id):
-            obs_space, action_space = task_spaces(env_id)
-            sizes[env_id] = f"observations {obs_space.shape[0]}, actions {action_space.shape[0]}"
-        return f"the run's {saved['env_id']} has {sizes[saved['env_id']]}; {args.env_id} has {sizes[args.env_id]}"
-    changed = [
-        f"--{k.replace('_', '-')} {getattr(args, k)} (the run's: {v})"
-        for k, v in saved.items()
-        if k in {f.name for f in dataclasses.fields(Args)} and k not in PER_INVOCATION and getattr(args, k) != v
-    ]
-    return "changed: " + ", ".join(changed)
-
-
 # ---------------------------------------------------------------- checkpoints
 
 
 def env_statistics(envs: EnvPoolVector, args: Args) -> dict:
     """The running normalisation statistics (over all envs), on the CPU."""
-    stats = {}
-    if args.norm_obs:
-        stats["obs_rms"] = envs.obs_rms.state()
-    if args.norm_reward:
-        stats["return_rms"] = envs.return_rms.state()
-    return stats
-
-
-def set_env_statistics(envs: EnvPoolVector, stats: dict) -> None:
-    for name, state in stats.items():
-        getattr(envs, name).load_state(state)
+    normalised = {"obs_rms": args.norm_obs, "return_rms": args.norm_reward}
+    return {name: getattr(envs, name).state() for name, on in normalised.items() if on}
 
 
 def save_checkpoint(
@@ -931,10 +876,14 @@ def save_checkpoint(
     global_step: int,
     iteration: int = 0,
 ) -> None:
-    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
-    statistics over all envs (env_statistics). With optimizer=None, a model.pt: the policy alone."""
+    """Write atomically: a run killed while saving keeps its previous checkpoint. Diverged if a parameter is not
+    finite, so that every checkpoint holds finite ones. env_stats: the normalisation statistics over all envs
+    (env_statistics). With optimizer=None, a model.pt: the policy alone."""
+    if not all(torch.isfinite(p).all() for p in agent.parameters()):
+        raise Diverged(f"non-finite parameters at iteration {iteration}")
     state = {
-        "script": SCRIPT,
+        "version": CHECKPOINT_VERSION,
+        "algorithm": ALGORITHM,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
         "env_statistics": env_stats,
@@ -954,10 +903,23 @@ def save_checkpoint(
     os.replace(tmp, path)
 
 
-def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: EnvPoolVector) -> None:
-    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
-    agent.load_state_dict(state["agent"])
-    set_env_statistics(envs, state["env_statistics"])
+def load_network(agent: Agent, state: dict, path: str) -> None:
+    """The saved network into agent; a UsageError with torch's own lines (the parameter and both shapes) if it
+    does not fit this script's."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except RuntimeError as e:
+        details = "; ".join(line.strip().rstrip(".") for line in str(e).splitlines()[1:] if line.strip())
+        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
+
+
+def restore_checkpoint(
+    state: dict, path: str, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: EnvPoolVector
+) -> None:
+    """Load what save_checkpoint wrote to path (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
+    load_network(agent, state, path)
+    for name, stats in state["env_statistics"].items():
+        getattr(envs, name).load_state(stats)
     if optimizer is not None:
         optimizer.load_state_dict(state["optimizer"])
         random.setstate(state["rng"]["python"])
@@ -969,13 +931,9 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer: torch.optim.Optimiz
 
 def restore_cuda_rng(rng: dict) -> None:
     """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
-    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's).
-    Earlier versions saved one state per visible GPU, of which the run used the first."""
-    saved = rng["cuda"]
-    if isinstance(saved, list):
-        saved = saved[0] if saved else None
-    if saved is not None:
-        torch.cuda.set_rng_state(saved)
+    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's)."""
+    if rng["cuda"] is not None:
+        torch.cuda.set_rng_state(rng["cuda"])
     else:
         torch.cuda.manual_seed(seed_from_state(rng["torch"]))
 
@@ -987,7 +945,8 @@ def seed_from_state(cpu_state: torch.Tensor) -> int:
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
-    """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
+    """Find and read a checkpoint (or a model.pt) given the file or its run folder: one of this algorithm, in the
+    format this script writes."""
     p = Path(path)
     if p.is_dir():
         p = next((p / name for name in ("checkpoint.pt", "model.pt") if (p / name).exists()), p / "checkpoint.pt")
@@ -997,9 +956,15 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         state = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
-    if not isinstance(state, dict) or state.get("script") != SCRIPT:
-        other = state.get("script") if isinstance(state, dict) else None
-        raise UsageError(f"--resume {path}: a checkpoint of {other or 'another program'}, not of {SCRIPT}")
+    if not isinstance(state, dict):
+        raise UsageError(f"--resume {path}: not a readable checkpoint ({type(state).__name__})")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise UsageError(
+            f"--resume {path}: a checkpoint of format version {state.get('version')}; "
+            f"this script reads version {CHECKPOINT_VERSION}"
+        )
+    if state["algorithm"] != ALGORITHM:
+        raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state
 
 
@@ -1017,9 +982,9 @@ def select_device(args: Args) -> torch.device:
 
 
 def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; a "/" of the env id is
-    "_" (MinAtar_Breakout-v1__...), so that every run folder sits in runs/ itself."""
-    env_id, stamp = args.env_id.replace("/", "_"), int(time.time())
+    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; a character of the env id
+    that file systems or scp mishandle ("/", ":") is "_", so that every run folder sits in runs/ itself."""
+    env_id, stamp = re.sub(r"[^\w.-]", "_", args.env_id), int(time.time())
     while Path("runs", f"{env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
         stamp += 1
     return f"{env_id}__{args.exp_name}__{args.seed}__{stamp}"
@@ -1050,20 +1015,20 @@ class StopRequest:
 
 
 class Progress:
-    """A progress bar on a terminal (--progress), plain lines otherwise; also measures the SPS, from the end of
-    the first iteration of this invocation on: that iteration includes torch.compile's compilation."""
+    """tqdm's bar, with its rate and ETA, on a terminal (--progress); a plain line at each logged iteration
+    otherwise, whose SPS counts from the end of this invocation's first iteration (which includes torch.compile's
+    compilation)."""
 
     def __init__(self, args: Args, num_iterations: int, global_step: int):
         self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
         self.returns = collections.deque(maxlen=20)
-        self.start, self.announced = None, False  # (time, global_step) at the end of the first iteration
+        self.start = None  # (time, global_step) at the end of the first iteration
         self.bar = tqdm(
             total=self.total_steps,
             initial=global_step,
             unit="step",
             dynamic_ncols=True,
             file=sys.stdout,
-            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",  # our SPS, not tqdm's rate
             disable=not args.progress,
         )
 
@@ -1082,17 +1047,14 @@ class Progress:
             self.start = (time.time(), global_step)
         if not show:
             return None
-        sps, eta, left = None, "n/a", self.total_steps - global_step
-        if global_step > self.start[1]:
-            sps = int((global_step - self.start[1]) / (time.time() - self.start[0]))
-            eta = str(datetime.timedelta(seconds=left // max(sps, 1)))
-            if not self.announced and left > 0:
-                self.announced = True
-                self.print(f"{sps} SPS: about {eta} for the remaining {left:,} steps")
+        steps = global_step - self.start[1]
+        sps = int(steps / (time.time() - self.start[0])) if steps else None
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         self.bar.update(global_step - self.bar.n)
-        self.bar.set_postfix_str(f"SPS={sps or 'n/a'}, mean_return={mean_return}, ETA={eta}")
+        self.bar.set_postfix_str(f"mean_return={mean_return}")
         if self.bar.disable:
+            left = (self.total_steps - global_step) // max(sps or 0, 1)
+            eta = str(datetime.timedelta(seconds=left)) if sps else "n/a"
             self.print(
                 f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
                 f"mean_return(last 20)={mean_return}, ETA={eta}"
@@ -1126,9 +1088,6 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
     )
     if checkpoint is not None:
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
-        if checkpoint["args"]["total_timesteps"] != args.total_timesteps:
-            saved = checkpoint["args"]["total_timesteps"]
-            print(f"note: --total-timesteps {args.total_timesteps:,} replaces the run's {saved:,}")
 
 
 def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
@@ -1137,13 +1096,7 @@ def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimi
     start_iteration, start_lr = 1, args.learning_rate
     if checkpoint is not None and checkpoint["iteration"] > 0:
         start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
-    # a partial, not a lambda: it can be sent to another process
-    return functools.partial(linear_lr, start_lr, start_iteration, num_iterations)
-
-
-def linear_lr(start_lr: float, start_iteration: int, num_iterations: int, iteration: int) -> float:
-    """The line from start_lr at start_iteration to 0 just after num_iterations, at iteration."""
-    return start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
+    return lambda iteration: start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
 
 
 def explained_variance(batch: Batch) -> float:
@@ -1180,14 +1133,14 @@ class Policy:
 
 
 def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another script is
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another algorithm is
     refused with the error of the command line, as a UsageError)."""
     _, state = load_checkpoint(path)
     known = {f.name for f in dataclasses.fields(Args)}
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
     obs_space, action_space = task_spaces(args.env_id)
     agent = Agent(obs_space.shape[0], action_space.shape[0], args).to(device)
-    agent.load_state_dict(state["agent"])
+    load_network(agent, state, path)
     return Policy(agent, args, state["env_statistics"], torch.device(device))
 
 
@@ -1219,8 +1172,8 @@ def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> lis
 
 
 class Run:
-    """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
-    it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
+    """A training run's bookkeeping, so that main holds only the algorithm's loop and what it logs: its folder, the
+    checkpoint it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
 
     def __init__(self, args: Args):
         validate_args(args)
@@ -1254,14 +1207,7 @@ class Run:
         if self.checkpoint is None:
             return True
         args, checkpoint = self.args, self.checkpoint
-        try:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs)
-        except (RuntimeError, ValueError):  # from load_state_dict
-            envs.close()
-            mismatch = network_mismatch(args, checkpoint["args"])
-            raise UsageError(
-                f"--resume {args.resume}: the saved network does not match these arguments ({mismatch})"
-            ) from None
+        restore_checkpoint(checkpoint, args.resume, agent, None if args.eval_only else optimizer, envs)
         if args.eval_only:
             envs.close()
             evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
@@ -1273,7 +1219,8 @@ class Run:
         return True
 
     def start(self, compiled: bool) -> None:
-        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals and progress."""
+        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals, progress, and a
+        new run's first checkpoint (at iteration 0)."""
         args = self.args
         print_summary(args, self.dir, self.device, compiled, self.checkpoint)
         self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
@@ -1299,14 +1246,8 @@ class Run:
             )
         self.stop = StopRequest(self.checkpoint_path)
         self.progress = Progress(args, self.num_iterations, self.global_step)
-        # the last finite state, restored if an iteration diverges; taken again whenever the parameters are checked
-        self.last_finite = self.state(self.global_step, self.iteration)
-
-    def state(self, global_step: int, iteration: int) -> tuple:
-        return copy.deepcopy((self.agent.state_dict(), self.optimizer.state_dict(), global_step, iteration))
-
-    def stop_requested(self) -> bool:
-        return self.stop.requested
+        if self.checkpoint is None and args.checkpoint_every:
+            self.save_checkpoint()
 
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way."""
@@ -1317,65 +1258,66 @@ class Run:
         self.writer.add_scalar("charts/episodic_length", length, episode_step)
         self.progress.episode(episodic_return)
 
-    def end_iteration(self, iteration: int, stats: dict[str, torch.Tensor], batch: Batch, timings: dict) -> bool:
-        """Logs (with the seconds of each phase, timings) and checks the parameters every log_every steps,
-        checkpoints every checkpoint_every steps; True if a signal asked the run to stop (its checkpoint is
-        then saved)."""
-        args, step, last = self.args, self.global_step, iteration == self.num_iterations
-        self.iteration = iteration
-        stopping = self.stop.requested and not last
-        # logs, the parameter check and its copy of the state every log_every steps, not every iteration:
-        # for short rollouts (A3C's are 5 steps) they would cost more than the iteration itself
-        log_now = stopping or last or crossed_multiple(args.log_every, step, self.batch_size)
-        sps = self.progress.iteration(iteration, step, show=log_now)
-        if log_now:
-            lr, stats = self.optimizer.param_groups[0]["lr"], {name: value.item() for name, value in stats.items()}
-            self.log(iteration, step, lr, stats, explained_variance(batch), advantage_histograms(batch), sps)
-            for name, seconds in timings.items():
-                self.writer.add_scalar(f"time/{name}", seconds, step)
-        if stopping or (
-            args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
+    def log_now(self, iteration: int) -> bool:
+        """Whether the iteration just done logs: every log_every steps, at the end and when a signal stops the run
+        (not every iteration: for short rollouts, A3C's 5 steps, logs would cost more than the iteration itself).
+        Shows the progress then."""
+        self.iteration, last = iteration, iteration == self.num_iterations
+        self.stopping = self.stop.requested and not last
+        log_now = self.stopping or last or crossed_multiple(self.args.log_every, self.global_step, self.batch_size)
+        self.sps = self.progress.iteration(iteration, self.global_step, show=log_now)
+        return log_now
+
+    def log(self, batch: Batch, timings: dict) -> None:
+        """What a logged iteration writes besides the update's statistics: the learning rate, the critic's explained
+        variance, the advantages' histograms, the seconds of each phase (timings) and the SPS."""
+        step = self.global_step
+        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
+        self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+        for name, values in advantage_histograms(batch).items():
+            self.writer.add_histogram(f"histograms/{name}", values, step)
+        for name, seconds in timings.items():
+            self.writer.add_scalar(f"time/{name}", seconds, step)
+        if self.sps is not None:
+            self.writer.add_scalar("charts/SPS", self.sps, step)
+
+    def end_iteration(self) -> bool:
+        """Checkpoints every checkpoint_every steps and at the end; True if a signal asked the run to stop (its
+        checkpoint is then saved)."""
+        args, last = self.args, self.iteration == self.num_iterations
+        if self.stopping or (
+            args.checkpoint_every
+            and (last or crossed_multiple(args.checkpoint_every, self.global_step, self.batch_size))
         ):
-            self.save_checkpoint(step, iteration)
-        if stopping:
+            self.save_checkpoint()
+        if self.stopping:
             self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
-                f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
+                f"stopped at global_step={self.global_step}; checkpoint saved to {self.checkpoint_path}; "
                 f"continue with --resume {self.dir}"
             )
-        return stopping
+        return self.stopping
 
-    def log(self, iteration: int, step: int, lr: float, stats: dict, explained: float, histograms: dict, sps) -> None:
-        """Check the parameters (Diverged if one is not finite), keep them as the last finite state, and log."""
-        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
-            raise Diverged(f"non-finite parameters at iteration {iteration}")
-        self.last_finite = self.state(step, iteration)
-        self.writer.add_scalar("charts/learning_rate", lr, step)
-        for name, value in stats.items():
-            self.writer.add_scalar(f"losses/{name}", value, step)
-        self.writer.add_scalar("losses/explained_variance", explained, step)
-        for name, values in histograms.items():
-            self.writer.add_histogram(f"histograms/{name}", values, step)
-        if sps is not None:
-            self.writer.add_scalar("charts/SPS", sps, step)
-
-    def save_checkpoint(self, global_step: int, iteration: int) -> None:
+    def save_checkpoint(self) -> None:
         env_stats = env_statistics(self.envs, self.args)
-        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, self.args, global_step, iteration)
+        args, step, iteration = self.args, self.global_step, self.iteration
+        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, args, step, iteration)
 
     @contextlib.contextmanager
     def guard(self):
-        """Around the training loop: a Diverged saves the last finite state as the checkpoint; the progress,
-        the writer and the envs are closed however the loop ends."""
+        """Around the training loop: a Diverged names the last checkpoint, whose parameters are finite; the
+        progress, the writer and the envs are closed however the loop ends."""
         try:
             yield
             self.env_stats = env_statistics(self.envs, self.args)
         except Diverged as e:
-            agent_state, optimizer_state, global_step, iteration = self.last_finite
-            self.agent.load_state_dict(agent_state)
-            self.optimizer.load_state_dict(optimizer_state)
-            self.save_checkpoint(global_step, iteration)
-            raise Diverged(f"{e}; the last finite state is saved to {self.checkpoint_path}") from None
+            path = self.checkpoint_path
+            kept = (
+                f"the last checkpoint, {path}, holds finite parameters"
+                if path.exists()
+                else "no checkpoint was written"
+            )
+            raise Diverged(f"{e}; {kept}") from None
         finally:
             self.progress.close()
             self.writer.close()
@@ -1397,19 +1339,12 @@ class Run:
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
 
-def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: False):
-    """loss_and_gradient, compiled unless --no-compile; uncompiled, with a warning, where the toolchain is
-    missing (a C++ compiler on the CPU, checked here; on CUDA, Triton's C compiler and Python's headers, which
-    fail the first call). stop_requested(): Ctrl-C reaches the compiler's processes too, and is no failure."""
+def compile_gradient(args: Args):
+    """loss_and_gradient, compiled with torch.compile unless --no-compile: the loss, the backward pass and the
+    clipping in one graph (the optimiser's step stays out: torch.optim breaks a graph). Where the first call fails
+    (torch.compile needs a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and
+    loss_and_gradient uncompiled from then on."""
     if not args.compile:
-        return loss_and_gradient
-    compiler = os.environ.get("CXX", "clang++" if sys.platform == "darwin" else "g++")  # the one inductor uses
-    if device.type == "cpu" and shutil.which(compiler) is None:
-        print(
-            f"warning: torch.compile needs the C++ compiler {compiler} on the CPU; running uncompiled "
-            "(install it, or pass --no-compile)",
-            file=sys.stderr,
-        )
         return loss_and_gradient
     import torch._inductor.config
 
@@ -1417,21 +1352,18 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
-    compiled = torch.compile(loss_and_gradient, dynamic=False)
+    compiled, tried = torch.compile(loss_and_gradient, dynamic=False), False
 
     def gradient_fn(*inputs, **kwargs):
-        nonlocal compiled
+        nonlocal compiled, tried
+        if tried:
+            return compiled(*inputs, **kwargs)
+        tried = True
         try:
             return compiled(*inputs, **kwargs)
-        except torch._dynamo.exc.BackendCompilerFailed as e:
-            why = str(e).strip().splitlines()[0][:200]
-            print(
-                "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"
-                if stop_requested()
-                else f"warning: torch.compile failed ({why}); running uncompiled (it needs a C compiler and Python's "
-                "headers on CUDA, a C++ compiler on the CPU; or pass --no-compile)",
-                file=sys.stderr,
-            )
+        except Exception as e:
+            why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            print(f"warning: torch.compile failed ({why}); running uncompiled (or pass --no-compile)", file=sys.stderr)
             compiled = loss_and_gradient
             return compiled(*inputs, **kwargs)
 
@@ -1440,8 +1372,7 @@ def compile_gradient(args: Args, device: torch.device, stop_requested=lambda: Fa
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
     """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU; the run then
-    restores the last state it found finite."""
+    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])
@@ -1451,12 +1382,9 @@ def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], ite
 if __name__ == "__main__":
     try:
         sys.exit(main(parse_args()))
-    except UsageError as e:
+    except (UsageError, Diverged) as e:  # bad input: exit code 2; a non-finite loss or parameter: 3
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except Diverged as e:
-        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
-        sys.exit(3)
+        sys.exit(2 if isinstance(e, UsageError) else 3)
     except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
         print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

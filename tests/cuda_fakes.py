@@ -115,19 +115,6 @@ def tiny_setup(module, num_minibatches: int):
 # ---------------------------------------------------------------- the checks of each family's CUDA path
 
 
-def check_restore_cuda_rng(module, calls: list) -> None:
-    """restore_cuda_rng, under running_on_one_gpu (whose calls are `calls`): a list of states (earlier versions')
-    restores its first, a state itself, and a CPU checkpoint's None seeds the GPU from the CPU state."""
-    module.restore_cuda_rng({"cuda": [cuda_state(3), cuda_state(4)], "torch": torch.get_rng_state()})
-    module.restore_cuda_rng({"cuda": cuda_state(5), "torch": torch.get_rng_state()})
-    module.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
-    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in calls] == [
-        ("set_rng_state", 3),
-        ("set_rng_state", 5),
-        ("manual_seed", module.seed_from_state(torch.get_rng_state())),
-    ]
-
-
 def check_one_host_read_per_update(module, reads: list) -> None:
     """An update reads one value on the host (under host_reads, whose reads are `reads`), however many
     minibatches. The step counts of an optimiser that is not fused (RMSprop, with foreach) are read too, but torch

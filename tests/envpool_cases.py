@@ -7,6 +7,8 @@ import inspect
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,7 @@ import torch
 from benchmark import gpu_check
 from tests import cuda_fakes
 from tests.envpool_fakes import FakeMujoco
-from tests.harness import ROOT, load_script, run_in_process, run_script, scalars
+from tests.harness import ROOT, load_script, preset, run_in_process, run_script, scalars
 
 ALGORITHMS = ("vsop", "ppo", "a3c", "dpo")
 scripts = {algo: load_script(f"{algo}_envpool") for algo in ALGORITHMS}
@@ -76,7 +78,7 @@ def test_defaults_are_table_6_and_the_authors_brax_scripts(algo):
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_each_script_s_config_holds_its_defaults(algo):
     script = scripts[algo]
-    values = script.load_config(str(ROOT / "configs" / "envpool" / f"{algo}.toml"))
+    values = preset(script, ROOT / "configs" / "envpool" / f"{algo}.toml")
     defaults = script.Args()
     assert {key: getattr(defaults, key) for key in values} == values
     assert set(TABLE_6_FIELDS) <= set(values)
@@ -115,9 +117,9 @@ def test_dpo_loss_is_dpo_continuous_s():
 @pytest.mark.parametrize(
     "env_id, message",
     [
-        ("Hopper-v3", "'Hopper-v3' is not one of EnvPool's MuJoCo tasks; did you mean Hopper-v4"),
-        ("CartPole-v1", "'CartPole-v1' is not one of EnvPool's MuJoCo tasks; one of Ant-v4, HalfCheetah-v4"),
-        ("Pong-v5", "'Pong-v5' is not one of EnvPool's MuJoCo tasks"),
+        ("Hopper-v3", "'Hopper-v3' is not one of EnvPool's MuJoCo tasks: Ant-v4, HalfCheetah-v4, Hopper-v4"),
+        ("CartPole-v1", "'CartPole-v1' is not one of EnvPool's MuJoCo tasks: Ant-v4, HalfCheetah-v4"),
+        ("Pong-v5", "'Pong-v5' is not one of EnvPool's MuJoCo tasks: Ant-v4"),
     ],
 )
 def test_an_id_that_is_no_mujoco_task_is_refused(algo, env_id, message):
@@ -129,9 +131,21 @@ def test_an_id_that_is_no_mujoco_task_is_refused(algo, env_id, message):
 def test_bad_input_is_one_line_and_exit_code_2(tmp_path):
     result = run_script("vsop_envpool", "--env-id", "Hoper-v4", "--env-threads", "1", cwd=tmp_path, timeout=120)
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [
-        "vsop_envpool.py: error: 'Hoper-v4' is not one of EnvPool's MuJoCo tasks; did you mean Hopper-v4?"
-    ]
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("vsop_envpool.py: error: 'Hoper-v4' is not one of EnvPool's MuJoCo tasks: Ant-v4, ")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_config_s_fields_are_flags_that_tyro_checks_and_its_name_is_the_exp_name(tmp_path):
+    """--config: the file's fields are flags before the command line's (which override them), its stem the default
+    exp name; a misspelt key gets tyro's own message and exit code 2, before anything is written."""
+    config = tmp_path / "small.toml"
+    config.write_text('learning_rate = 3e-4\nnorm_obs = false\nactivation = "tanh"\n')
+    args = vsop.parse_args(["--config", str(config), "--activation", "relu"])
+    assert (args.exp_name, args.learning_rate, args.norm_obs, args.activation) == ("small", 3e-4, False, "relu")
+    config.write_text("lerning_rate = 3e-4\n")
+    result = run_script("vsop_envpool", "--config", str(config), cwd=tmp_path, timeout=120)
+    assert result.returncode == 2 and "Perhaps you meant" in result.stderr and "--learning-rate" in result.stderr
     assert not (tmp_path / "runs").exists()
 
 
@@ -399,17 +413,43 @@ def test_another_script_s_run_is_refused_and_another_task_is_named(hopper_run):
     with pytest.raises(vsop.UsageError, match="a checkpoint of ppo_envpool, not of vsop_envpool"):
         vsop.load_policy(str(run_dir))
     ppo = scripts["ppo"]
-    obs_space, action_space = ppo.task_spaces("Ant-v4")
-    sizes = f"observations {obs_space.shape[0]}, actions {action_space.shape[0]}"
-    with pytest.raises(ppo.UsageError, match=f"the run's Hopper-v4 has observations 11, actions 3; Ant-v4 has {sizes}"):
+    obs_dim = ppo.task_spaces("Ant-v4")[0].shape[0]
+    # torch's own lines: each parameter, with its shape in the checkpoint and in this script's network
+    mismatch = (
+        r"size mismatch for critic.0.weight: copying a param with shape torch.Size\(\[512, 11\]\) from checkpoint, "
+    )
+    mismatch += rf"the shape in current model is torch.Size\(\[512, {obs_dim}\]\); "
+    with pytest.raises(ppo.UsageError, match=rf"the saved network does not fit this script's \(.*{mismatch}"):
         run_in_process(ppo, ["--resume", str(run_dir), "--env-id", "Ant-v4", "--total-timesteps", "96"], folder)
+
+
+@pytest.mark.parametrize("hopper_run", ["vsop"], indirect=True)
+def test_a_checkpoint_of_another_format_version_is_refused_and_a_renamed_copy_reads_its_own(hopper_run, tmp_path):
+    _, _, _, run_dir, _, _ = hopper_run
+    state = torch.load(run_dir / "model.pt", weights_only=False)
+    assert (state["version"], state["algorithm"]) == (1, "vsop_envpool")
+    old = tmp_path / "old.pt"
+    torch.save({k: v for k, v in state.items() if k != "version"}, old)
+    with pytest.raises(vsop.UsageError, match="a checkpoint of format version None; this script reads version 1"):
+        vsop.load_policy(str(old))
+    renamed = tmp_path / "my_vsop.py"
+    renamed.write_text(Path(vsop.__file__).read_text())
+    code = "import sys, my_vsop; my_vsop.load_policy(sys.argv[1]); print(my_vsop.SCRIPT)"
+    result = subprocess.run([sys.executable, "-c", code, str(run_dir)], cwd=tmp_path, capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.split() == ["my_vsop"], result.stderr
 
 
 # ---------------------------------------------------------------- the CUDA path (fixtures: tests/cuda_fakes.py)
 
 
 def test_restore_cuda_rng(running_on_one_gpu):
-    cuda_fakes.check_restore_cuda_rng(vsop, running_on_one_gpu)
+    """A CUDA state is restored; a CPU checkpoint's None seeds the GPU from the CPU state."""
+    vsop.restore_cuda_rng({"cuda": cuda_fakes.cuda_state(5), "torch": torch.get_rng_state()})
+    vsop.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
+    assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
+        ("set_rng_state", 5),
+        ("manual_seed", vsop.seed_from_state(torch.get_rng_state())),
+    ]
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
@@ -420,7 +460,43 @@ def test_an_update_reads_one_value_on_the_host_however_many_minibatches(algo, ho
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_an_update_with_a_non_finite_loss_raises_diverged(algo):
-    cuda_fakes.check_a_non_finite_loss_raises_diverged(scripts[algo])
+    """A NaN loss in the third of 8 minibatches raises Diverged, after every minibatch ran (one check, at the end)."""
+    script = scripts[algo]
+    agent, optimizer, args, batch = cuda_fakes.tiny_setup(script, 4)
+    calls = []
+
+    def loss_nan_at_the_third_call(*inputs, **kwargs):
+        outputs = script.loss_and_gradient(*inputs, **kwargs)
+        calls.append(True)
+        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
+
+    with pytest.raises(script.Diverged, match=r"^non-finite loss at iteration 7$"):
+        script.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
+    assert len(calls) == 8
+
+
+def test_a_diverged_run_exits_3_naming_its_last_checkpoint_which_is_finite(tmp_path, monkeypatch):
+    """The checkpoint of iteration 0 is written before training; a NaN loss in iteration 2 ends the run with exit
+    code 3 and names it."""
+    update = vsop.update
+
+    def nan_loss(*inputs, **kwargs):
+        loss, *rest = vsop.loss_and_gradient(*inputs, **kwargs)
+        return loss * math.nan, *rest
+
+    def nan_in_the_second_iteration(agent, optimizer, batch, args, iteration, gradient_fn):
+        return update(agent, optimizer, batch, args, iteration, nan_loss if iteration == 2 else gradient_fn)
+
+    monkeypatch.setattr(vsop, "update", nan_in_the_second_iteration)
+    flags = [*RUN[: RUN.index("--log-every")], "--checkpoint-every", "1000", "--total-timesteps", "96", "--no-progress"]
+    with pytest.raises(
+        vsop.Diverged, match=r"^non-finite loss at iteration 2; the last checkpoint, runs/.*checkpoint.pt,"
+    ):
+        run_in_process(vsop, flags, tmp_path)
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert (state["iteration"], state["global_step"]) == (0, 0)
+    assert all(torch.isfinite(p).all() for p in state["agent"].values())
 
 
 def test_check_finite_names_the_first_non_finite_minibatch():

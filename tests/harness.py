@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import torch
@@ -22,6 +23,13 @@ def load_script(name: str):
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def preset(module, path) -> dict:
+    """The Args fields a TOML preset sets, as the script reads them: its keys become flags that tyro checks."""
+    args = module.parse_args(["--config", str(path)])
+    with open(path, "rb") as f:
+        return {key: getattr(args, key) for key in tomllib.load(f)}
 
 
 def script_env() -> dict:

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, scalars
+from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, scalars
 from tests.test_continuous_runs import LOGGED, run_in_process
 from tests.test_discrete import fixed_agent
 
@@ -56,7 +56,7 @@ def test_a_box_action_env_is_refused_naming_the_continuous_script():
 def test_classic_preset_on_cartpole_trains_with_adam_and_saves_a_policy(tmp_path, capsys):
     """configs/classic/a3c.toml on CartPole-v1, synchronously: the usual tags, Adam's state in the checkpoint, and
     the saved policy on one observation and on a batch."""
-    values = a3c.load_config(str(PRESET))
+    values = preset(a3c, PRESET)
     assert (values["optimizer"], values["adam_eps"], values["vf_coef"]) == ("adam", 1e-5, 1.0)
     steps = 64 * values["num_envs"] * values["num_steps"]  # 2048
     flags = ["--config", str(PRESET), "--no-compile", "--no-cuda", "--no-progress", "--log-every", str(steps // 2)]

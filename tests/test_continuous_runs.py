@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_in_process, run_script, scalars
+from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, run_in_process, run_script, scalars
 
 vsop = load_script("vsop_continuous")
 SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
@@ -89,9 +89,14 @@ FAKE_BATCH = vsop.Batch(*[None] * 8, values=np.zeros(2), advantages=np.zeros(2))
 
 
 BAD_INPUTS = [
-    (["--env-id", "Hopperr-v4"], "unknown environment id 'Hopperr-v4'; did you mean Hopper-v4"),
+    # Gymnasium's own message
+    (
+        ["--env-id", "Hopperr-v4"],
+        "cannot make environment 'Hopperr-v4': NameNotFound: Environment `Hopperr` doesn't exist. "
+        "Did you mean: `Hopper`?",
+    ),
     # the env id before the budget, which depends on it less than the user's eye does
-    (["--env-id", "Hopperr-v4", "--total-timesteps", "64"], "unknown environment id 'Hopperr-v4'"),
+    (["--env-id", "Hopperr-v4", "--total-timesteps", "64"], "cannot make environment 'Hopperr-v4'"),
     (["--env-id", "CartPole-v1"], "CartPole-v1 has a Discrete action space"),
     (["--env-id", "tests.envs:DiscreteObservations-v0"], "has a Discrete observation space"),
     (["--num-minibatches", "3"], "num_envs * num_steps = 2048 is not divisible by --num-minibatches 3"),
@@ -105,17 +110,19 @@ BAD_INPUTS = [
     (["--gamma", "1.5"], "--gamma must be in [0, 1], got 1.5"),
     (["--gae-lambda", "-0.1"], "--gae-lambda must be in [0, 1], got -0.1"),
     (["--log-every", "0"], "--log-every must be positive, got 0"),
-    (["--config", "missing.toml"], "config file not found: missing.toml"),
+    (["--config", "missing.toml"], "cannot read config file missing.toml: No such file or directory"),
     (["--config", "."], "cannot read config file ."),
     (["--config", "bad.toml"], "malformed config file bad.toml"),
-    (["--config", "typo.toml"], "unknown key 'learnig_rate' in config file typo.toml (did you mean 'learning_rate'?)"),
-    (["--config", "wrongtype.toml"], "config file wrongtype.toml: num_steps = '2048' is not of type int"),
+    # a preset's keys are flags before the user's own: tyro's messages (exit 2)
+    (["--config", "typo.toml"], "Unrecognized options: --learnig-rate"),
+    (["--config", "wrongtype.toml"], "Error parsing --num-steps"),
     (["--resume", "nowhere"], "--resume nowhere: no checkpoint found"),
     (["--resume", "other.pt"], "--resume other.pt: a checkpoint of ppo_continuous, not of vsop_continuous"),
     (["--eval-only"], "--eval-only needs --resume PATH"),
 ]
 
 
+TYRO = ("Unrecognized options", "Error parsing")
 # the cases that depend on the script: its name in messages, its checkpoints, its own flags
 OWN_BAD_INPUTS = {
     "ppo_continuous": [
@@ -153,9 +160,9 @@ OWN_CASES = [(script, flags, message) for script, cases in OWN_BAD_INPUTS.items(
 def write_bad_inputs(folder, script):
     (folder / "bad.toml").write_text("num_steps = = 3\n")
     (folder / "typo.toml").write_text("learnig_rate = 1e-3\n")
-    (folder / "wrongtype.toml").write_text('num_steps = "2048"\n')
+    (folder / "wrongtype.toml").write_text("num_steps = 2.5\n")
     other = "ppo_continuous" if script == "vsop_continuous" else "vsop_continuous"
-    torch.save({"script": other}, folder / "other.pt")
+    torch.save({"version": 1, "algorithm": other}, folder / "other.pt")
 
 
 @pytest.mark.parametrize("script, flags, message", CASES, ids=[f"{s} {' '.join(f)}" for s, f, _ in CASES])
@@ -164,7 +171,7 @@ def test_bad_input_is_one_line_and_exit_code_2(tmp_path, script, flags, message)
     result = run_script(script, "--env-id", "Hopper-v4", *flags, "--no-cuda", cwd=tmp_path)
     assert result.returncode == 2, result.stderr
     lines = result.stderr.splitlines()
-    if "Unrecognized options" in message:  # tyro's own report of a flag the script does not have
+    if message.startswith(TYRO):  # tyro's own report of a flag the script does not have, or of a bad value
         assert any(message in line for line in lines) and "Traceback" not in result.stderr
         return
     (line,) = lines  # one line, and nothing else on stderr
@@ -173,10 +180,15 @@ def test_bad_input_is_one_line_and_exit_code_2(tmp_path, script, flags, message)
 
 
 @pytest.mark.parametrize("flags, message", BAD_INPUTS, ids=[" ".join(f) for f, _ in BAD_INPUTS])
-def test_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypatch, flags, message):
+def test_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypatch, capsys, flags, message):
     """Every case through the script's own parse_args and main, which the process above turns into one line."""
     write_bad_inputs(tmp_path, "vsop_continuous")
     monkeypatch.chdir(tmp_path)
+    if message.startswith(TYRO):
+        with pytest.raises(SystemExit) as exit_:
+            vsop.parse_args(["--env-id", "Hopper-v4", *flags])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err
+        return
     with pytest.raises(vsop.UsageError) as error:
         vsop.main(vsop.parse_args(["--env-id", "Hopper-v4", *flags, "--no-cuda"]))
     assert message in str(error.value) and "\n" not in str(error.value)
@@ -189,7 +201,7 @@ def test_own_bad_input_is_rejected_before_anything_is_written(tmp_path, monkeypa
     module = load_script(script)
     write_bad_inputs(tmp_path, script)
     monkeypatch.chdir(tmp_path)
-    if "Unrecognized options" in message:
+    if message.startswith(TYRO):
         with pytest.raises(SystemExit) as exit_:
             module.parse_args(["--env-id", "Hopper-v4", *flags])
         assert exit_.value.code == 2 and message in capsys.readouterr().err
@@ -237,7 +249,7 @@ def test_non_finite_loss_stops_with_exit_code_3_after_a_checkpoint(tmp_path, scr
     result = run_script(script, *flags, cwd=tmp_path)
     assert_clean_exit(result, 3)
     (run_dir,) = run_dirs(tmp_path)
-    saved = f"; the last finite state is saved to runs/{run_dir.name}/checkpoint.pt"
+    saved = f"; the last checkpoint, runs/{run_dir.name}/checkpoint.pt, holds finite parameters"
     # asynchronous workers: the first report of either worker's first iteration (1 or 2) stops the run
     iterations = (1, 2) if extra else (1,)
     lines = result.stderr.splitlines()
@@ -292,7 +304,7 @@ def test_save_model_evaluate_and_extend(tmp_path, capsys):
     extend = ["--resume", str(run_dir), "--total-timesteps", "1024", "--eval-episodes", "2", "--no-progress"]
     capsys.readouterr()
     assert run_in_process(module, extend, tmp_path) == 0
-    assert "note: --total-timesteps 1,024 replaces the run's 512\n" in capsys.readouterr().out
+    assert "for 1,024 steps" in capsys.readouterr().out
     logged = scalars(run_dir)
     # 6e-4 and 3e-4 over 2 iterations; extended to 4, the line goes on from 3e-4 to 0: no jump back up
     assert [step for step, _ in logged["charts/learning_rate"]] == [256, 512, 768, 1024]
@@ -326,20 +338,6 @@ def test_capture_video_records_training_and_evaluation_episodes(tmp_path):
     # and the run says where they went
     assert f"recording episodes of training env 0 to videos/{run_dir.name}/train-0/" in result.stdout
     assert f"videos of the evaluation episodes saved to videos/{run_dir.name}/eval-256/" in result.stdout
-    assert result.stderr.count("renders in software") == 1
-
-
-@pytest.mark.slow
-def test_missing_renderer_is_an_error_naming_mujoco_gl(tmp_path, monkeypatch):
-    monkeypatch.setenv("MUJOCO_GL", "glfw")  # no display here: glfw cannot make a context
-    result = run_script(
-        "vsop_continuous", "--env-id", "InvertedPendulum-v4", "--capture-video", "--no-cuda", cwd=tmp_path
-    )
-    assert_clean_exit(result, 2)
-    assert (
-        "vsop_continuous.py: error: cannot render InvertedPendulum-v4 with MUJOCO_GL=glfw (FatalError); "
-        "set MUJOCO_GL=egl or MUJOCO_GL=osmesa"
-    ) in result.stderr
 
 
 @pytest.mark.slow
@@ -350,8 +348,8 @@ def test_progress_bar_or_plain_lines(tmp_path):
     assert "iteration 2/2, global_step=512, SPS=" in plain.stdout and "ETA=" in plain.stdout
     bar = run_script("vsop_continuous", *flags, "--progress", cwd=tmp_path)
     assert_clean_exit(bar, 0)
-    assert "512/512" in bar.stdout and "mean_return=" in bar.stdout and "iteration 2/2" not in bar.stdout
-    assert "SPS=" in bar.stdout and "step/s" not in bar.stdout and "it/s" not in bar.stdout  # one speed, ours
+    assert "iteration 2/2" not in bar.stdout  # tqdm's bar, on stderr, with its own rate and ETA
+    assert "512/512" in bar.stderr and "step/s" in bar.stderr and "mean_return=" in bar.stderr
 
 
 # the paper's Table 7 (classic control) columns
@@ -377,7 +375,7 @@ CLASSIC_AUTHORS = {
 def test_classic_control_presets_run_on_pendulum(tmp_path, capsys, config):
     module = load_script(f"{config}_continuous")
     path = ROOT / "configs" / "classic" / f"{config}.toml"
-    values = module.load_config(str(path))
+    values = preset(module, path)
     common = dict(gamma=0.99, width=64, activation="tanh", ent_coef=0.01)
     assert values == {**common, **TABLE_7[config], **CLASSIC_AUTHORS[config]}
     steps = 2 * values["num_envs"] * values["num_steps"]

@@ -7,6 +7,7 @@ that answer as such a machine would and record what is done to its generator, an
 recorded and fails.
 """
 
+import dataclasses
 import json
 import os
 
@@ -32,7 +33,7 @@ SMOKE = ["--env-id", "Hopper-v4", "--num-steps", "256", "--num-minibatches", "2"
 SMOKE += ["--checkpoint-every", "256", "--no-compile", "--no-cuda", "--no-progress"]
 
 
-def test_a_no_cuda_run_never_initialises_cuda_and_resumes_a_checkpoint_of_two_gpus(tmp_path, two_visible_gpus):
+def test_a_no_cuda_run_never_initialises_cuda_and_resumes_without_it(tmp_path, two_visible_gpus):
     assert run_in_process(vsop, [*SMOKE, "--total-timesteps", "512"], tmp_path) == 0
     assert two_visible_gpus == []  # two iterations, two checkpoints, and CUDA was never initialised
     assert os.environ["CUDA_VISIBLE_DEVICES"] == ""  # hidden from the env workers too
@@ -40,9 +41,6 @@ def test_a_no_cuda_run_never_initialises_cuda_and_resumes_a_checkpoint_of_two_gp
     state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     assert state["rng"]["cuda"] is None
 
-    # a checkpoint as earlier versions wrote it on a machine with two GPUs: the state of each
-    state["rng"]["cuda"] = [cuda_state(1), cuda_state(2)]
-    torch.save(state, run_dir / "checkpoint.pt")
     assert run_in_process(vsop, ["--resume", str(run_dir), "--total-timesteps", "768", "--no-progress"], tmp_path) == 0
     assert two_visible_gpus == []
     assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["global_step"] == 768
@@ -53,7 +51,7 @@ def restore_into_a_new_agent(state: dict) -> None:
     agent = vsop.Agent(11, 3, args)
     envs = vsop.make_envs(args, 1)
     try:
-        vsop.restore_checkpoint(state, agent, vsop.make_optimizer(agent, args), envs)
+        vsop.restore_checkpoint(state, agent, vsop.make_optimizer(agent, args), envs, "checkpoint.pt")
     finally:
         envs.close()
 
@@ -72,12 +70,6 @@ def checkpoint_with_cuda_state(cuda) -> dict:
     return state
 
 
-def test_a_checkpoint_of_two_gpus_resumes_on_one_with_the_state_of_the_first(running_on_one_gpu):
-    restore_into_a_new_agent(checkpoint_with_cuda_state([cuda_state(1), cuda_state(2)]))
-    ((call, saved),) = running_on_one_gpu  # one call, for the current device: no second device to fail on
-    assert call == "set_rng_state" and torch.equal(saved, cuda_state(1))
-
-
 def test_a_run_on_cuda_saves_and_restores_the_state_of_its_gpu(tmp_path, running_on_one_gpu):
     args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
     agent = vsop.Agent(11, 3, args)
@@ -92,32 +84,15 @@ def test_a_run_on_cuda_saves_and_restores_the_state_of_its_gpu(tmp_path, running
     assert call == "set_rng_state" and torch.equal(saved, cuda_state(7))
 
 
-@pytest.mark.parametrize("saved", [None, []], ids=["none", "earlier versions' empty list"])
-def test_a_cpu_checkpoint_resumed_on_cuda_seeds_cuda_from_its_cpu_state(running_on_one_gpu, saved):
+def test_a_cpu_checkpoint_resumed_on_cuda_seeds_cuda_from_its_cpu_state(running_on_one_gpu):
     generator = torch.Generator().manual_seed(5)  # torch.manual_seed would seed the simulated GPU too
     torch.rand(3, generator=generator)
     torch.set_rng_state(generator.get_state())
-    state = checkpoint_with_cuda_state(saved)
+    state = checkpoint_with_cuda_state(None)
     restore_into_a_new_agent(state)
-    assert running_on_one_gpu == [("manual_seed", vsop.seed_from_state(state["rng"]["torch"]))]
+    seed = int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(state["rng"]["torch"])))
+    assert running_on_one_gpu == [("manual_seed", seed)]
     assert torch.equal(torch.get_rng_state(), state["rng"]["torch"])  # the CPU stream goes on as saved
-
-
-@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
-def test_the_seed_comes_from_the_cpu_state_and_leaves_the_cpu_stream_alone(module):
-    torch.manual_seed(1)  # the seed of a run: its first iteration's CUDA stream comes from this seed
-    first = torch.get_rng_state()
-    torch.rand(100)  # an iteration later
-    later = torch.get_rng_state()
-    seeds = module.seed_from_state(first), module.seed_from_state(later), module.seed_from_state(later.clone())
-    assert seeds[1] == seeds[2] and len({seeds[0], seeds[1], 1}) == 3
-    assert all(0 <= seed < 2**63 for seed in seeds)
-    assert torch.equal(torch.get_rng_state(), later)
-
-
-@pytest.mark.parametrize("module", ONE_PER_FAMILY, ids=lambda m: m.SCRIPT)
-def test_restore_cuda_rng_of_each_family(module, running_on_one_gpu):
-    cuda_fakes.check_restore_cuda_rng(module, running_on_one_gpu)
 
 
 # ---------------------------------------------------------------- torch.compile without its toolchain
@@ -132,25 +107,24 @@ def vsop_minibatch(args):
 
 @pytest.mark.slow
 def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompiled(monkeypatch, capsys):
-    """As on a CUDA machine without Triton's C compiler or Python.h: the up-front check passes, and inductor
-    fails to build the first compiled call (here: the C++ compiler it is given does not work)."""
+    """As on a machine without the compiler inductor needs (a C++ compiler on the CPU; Triton's C compiler or
+    Python.h on CUDA): inductor fails to build the first compiled call (here: the C++ compiler it is given does
+    not work)."""
     import torch._inductor.config
 
     monkeypatch.setattr(torch._inductor.config.cpp, "cxx", (None, "false"))
     monkeypatch.setattr(torch._inductor.config, "fx_graph_cache", False)
     torch._dynamo.reset()  # nothing compiled before in this process is reused
     args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
-    gradient_fn = vsop.compile_gradient(args, torch.device("cpu"))
+    assert vsop.compile_gradient(dataclasses.replace(args, compile=False)) is vsop.loss_and_gradient
+    gradient_fn = vsop.compile_gradient(args)
     assert gradient_fn is not vsop.loss_and_gradient and compile_warnings(capsys) == []
 
     agent, *minibatch = vsop_minibatch(args)
     first = gradient_fn(agent, *minibatch, args=args)
     (warning,) = compile_warnings(capsys)
     assert warning.startswith("warning: torch.compile failed (") and "InvalidCxxCompiler" in warning
-    assert warning.endswith(
-        "running uncompiled (it needs a C compiler and Python's headers on CUDA, "
-        "a C++ compiler on the CPU; or pass --no-compile)"
-    )
+    assert warning.endswith("; running uncompiled (or pass --no-compile)")
     eager_agent, *eager_minibatch = vsop_minibatch(args)
     eager = vsop.loss_and_gradient(eager_agent, *eager_minibatch, args=args)
     assert all(torch.equal(a, b) for a, b in zip(first, eager))  # the same call, uncompiled
@@ -158,32 +132,6 @@ def test_compile_without_its_toolchain_warns_at_the_first_call_and_runs_uncompil
     gradient_fn(agent, *minibatch, args=args)
     assert compile_warnings(capsys) == []  # warned once; no second attempt
     torch._dynamo.reset()
-
-
-def test_a_compilation_that_the_stop_signal_ended_is_a_note_not_a_toolchain_warning(monkeypatch, capsys):
-    """Ctrl-C in the first, compiling iteration reaches the compiler's processes too (the terminal signals the
-    whole process group) and fails the compiled call: the run says so, not that a compiler is missing, and the
-    call runs uncompiled either way."""
-
-    def failing_call(*_, **__):
-        error = torch._dynamo.exc.BackendCompilerFailed.__new__(torch._dynamo.exc.BackendCompilerFailed)
-        Exception.__init__(error, "CppCompileError: C++ compile error")
-        raise error
-
-    monkeypatch.setattr(torch, "compile", lambda fn, **kwargs: failing_call)
-    args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4", compile=True)
-    for stopping, expected in [
-        (True, "note: the stop signal ended torch.compile's compiler; this iteration runs uncompiled"),
-        (False, "warning: torch.compile failed (CppCompileError: C++ compile error); running uncompiled"),
-    ]:
-        gradient_fn = vsop.compile_gradient(args, torch.device("cpu"), lambda stopping=stopping: stopping)
-        agent, *minibatch = vsop_minibatch(args)
-        first = gradient_fn(agent, *minibatch, args=args)
-        (line,) = compile_warnings(capsys)
-        assert line.startswith(expected)
-        eager_agent, *eager_minibatch = vsop_minibatch(args)
-        eager = vsop.loss_and_gradient(eager_agent, *eager_minibatch, args=args)
-        assert all(torch.equal(a, b) for a, b in zip(first, eager))
 
 
 def compile_warnings(capsys) -> list[str]:

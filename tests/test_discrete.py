@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch.distributions import Categorical
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars
+from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, run_script, scalars
 from tests.test_continuous_runs import LOGGED, OWN_TAGS, run_in_process
 
 SCRIPTS = ["vsop_discrete", "ppo_discrete"]
@@ -42,13 +42,13 @@ def test_defaults_are_the_classic_preset_and_otherwise_the_continuous_twins():
     authors' settings Table 7 leaves out); every other field is the continuous twin's."""
     for path in sorted(ROOT.glob("*_discrete.py")):
         module, algorithm = load_script(path.stem), path.stem.removesuffix("_discrete")
-        preset = module.load_config(str(ROOT / "configs" / "classic" / f"{algorithm}.toml"))
+        values = preset(module, ROOT / "configs" / "classic" / f"{algorithm}.toml")
         args, twin = module.Args(), load_script(f"{algorithm}_continuous").Args()
         assert args.env_id == "CartPole-v1" and args.total_timesteps == 500_000
-        assert {key: getattr(args, key) for key in preset} == preset
+        assert {key: getattr(args, key) for key in values} == values
         # --clip-action only where there is an action box
         assert not hasattr(args, "clip_action") and twin.clip_action
-        rest = set(dataclasses.asdict(args)) - set(preset) - {"env_id", "exp_name"}
+        rest = set(dataclasses.asdict(args)) - set(values) - {"env_id", "exp_name"}
         assert {k: getattr(args, k) for k in rest} == {k: getattr(twin, k) for k in rest}
 
 
@@ -147,7 +147,7 @@ def test_classic_preset_on_cartpole_logs_resumes_and_loads(tmp_path, capsys, scr
     CUDA."""
     module = MODULES[script]
     config = ROOT / "configs" / "classic" / f"{script.removesuffix('_discrete')}.toml"
-    values = module.load_config(str(config))
+    values = preset(module, config)
     batch = values["num_envs"] * values["num_steps"]
     steps = max(2, 1024 // batch) * batch
     flags = ["--config", str(config), "--no-compile", "--no-cuda", "--no-progress", "--log-every", str(steps // 2)]

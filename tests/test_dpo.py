@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_in_process, scalars
+from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, run_in_process, scalars
 from tests.test_continuous_runs import LOGGED, OWN_TAGS
 from tests.test_discrete import fixed_agent
 
@@ -138,7 +138,7 @@ def test_a_drift_scale_that_is_not_positive_is_refused(flags):
 
 @pytest.mark.parametrize("module", MODULES.values(), ids=SCRIPTS)
 def test_the_classic_preset_is_table_7_and_the_authors_code(module):
-    values = module.load_config(str(CLASSIC))
+    values = preset(module, CLASSIC)
     table_7 = dict(learning_rate=1e-3, num_envs=4, num_steps=4, gamma=0.99, gae_lambda=1.0, num_minibatches=1)
     table_7 |= dict(update_epochs=10, max_grad_norm=5.0, width=64, activation="tanh", clip_coef=0.2, ent_coef=0.01)
     # dpo_classic.py and tune_dpo_classic.py: its value loss is clipped whatever CLIP_VLOSS says

@@ -245,7 +245,7 @@ def script_iteration(script, agent, args, seed):
     optimizer = script.make_optimizer(agent, args)
     cpu = torch.device("cpu")
     batch, _ = script.rollout_and_advantages(agent, envs, next_obs, args, cpu, lambda *episode: None)
-    stats = script.update(agent, optimizer, batch, args, 1, script.compile_gradient(args, cpu))
+    stats = script.update(agent, optimizer, batch, args, 1, script.compile_gradient(args))
     envs.close()
     return {
         "obs": batch.obs.reshape(-1, batch.obs.shape[-1]),
@@ -415,7 +415,7 @@ def test_rmpg_update_equals_reference_update():
 
     torch.manual_seed(11)
     optimizer = script.make_optimizer(agent, args)
-    stats = script.update(agent, optimizer, batch, args, 1, script.compile_gradient(args, torch.device("cpu")))
+    stats = script.update(agent, optimizer, batch, args, 1, script.compile_gradient(args))
     torch.manual_seed(11)
     low, high = (torch.as_tensor(b, dtype=torch.float32) for b in script.action_box("Hopper-v4"))
     pg_loss = reference_rmpg_update(reference, batch, args, low, high)

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from benchmark.common import read_env_id
-from tests.harness import ROOT, load_script, run_dirs, run_in_process, scalars
+from tests.harness import ROOT, load_script, preset, run_dirs, run_in_process, scalars
 from tests.test_continuous_runs import LOGGED
 
 SCRIPTS = ["vsop_discrete", "ppo_discrete", "a3c_discrete", "dpo_discrete"]
@@ -61,7 +61,7 @@ def make_args(module, **overrides):
 @pytest.mark.parametrize("method", TABLE_5)
 def test_each_preset_is_table_5_and_the_authors_code(method):
     module = MODULES[f"{method}_discrete"]
-    values = module.load_config(str(PRESETS / f"{method}.toml"))
+    values = preset(module, PRESETS / f"{method}.toml")
     assert values == TABLE_5[method] | AUTHORS[method]
     module.validate_args(make_args(module, **values))  # the env id aside, which would import minatar
 
@@ -72,7 +72,7 @@ def test_a_minatar_id_without_the_package_is_a_one_line_error(monkeypatch):
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda name, *a: None if name == "minatar" else find_spec(name, *a)
     )
-    message = "MinAtar/Breakout-v1 needs the minatar package: pip install minatar (with uv: uv run --extra minatar ...)"
+    message = "MinAtar/Breakout-v1 needs the minatar package: pip install minatar"
     with pytest.raises(vsop.UsageError) as error:
         vsop.validate_args(make_args(vsop, env_id="MinAtar/Breakout-v1"))
     assert str(error.value) == message
@@ -120,9 +120,3 @@ def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tm
     code = f"import vsop_discrete; p = vsop_discrete.load_policy({str(run_dir)!r}); print(p([[0.0] * 400] * 3).shape)"
     loaded = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert loaded.returncode == 0 and loaded.stdout.strip() == "(3,)", loaded.stderr[-2000:]
-
-
-@pytest.mark.parametrize("env_id", ["Breakout-v1", "minatar/Breakout-v1"])
-def test_a_minatar_game_without_its_namespace_is_offered_with_it(env_id):
-    with pytest.raises(vsop.UsageError, match=r"did you mean MinAtar/Breakout-v1[,?]"):
-        vsop.validate_args(make_args(vsop, env_id=env_id))

@@ -56,8 +56,10 @@ def test_a_second_signal_says_whether_a_checkpoint_is_kept(tmp_path, script):
 
 @pytest.mark.slow
 def test_ctrl_c_twice_in_the_first_iteration_says_nothing_was_kept(tmp_path):
-    """As a user does it: Ctrl-C, then Ctrl-C again a second later, before the first checkpoint."""
+    """As a user does it: Ctrl-C, then Ctrl-C again a second later, in a run that writes no checkpoint (with
+    checkpoints, the first is written before the first iteration)."""
     flags = ["--env-id", "Hopper-v4", "--num-steps", "200000", "--total-timesteps", "400000", "--num-minibatches", "4"]
+    flags += ["--checkpoint-every", "0"]
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / "vsop_continuous.py"), *flags, "--no-compile", "--no-cuda", "--no-progress"],
         cwd=tmp_path,
@@ -141,11 +143,13 @@ def test_the_readme_s_policy_example_runs_one_episode(tmp_path, monkeypatch):
     assert isinstance(namespace["episode_return"], float) and (namespace["terminated"] or namespace["truncated"])
 
 
-def test_a_misspelled_env_id_suggests_only_ids_that_can_train_here():
+def test_an_unknown_env_id_is_gymnasium_s_message_in_one_line():
     with pytest.raises(vsop.UsageError) as error:
         vsop.validate_args(vsop.Args(env_id="Hopperr-v4"))
-    # Hopper-v3 is registered, but its env has moved to another package
-    assert str(error.value) == "unknown environment id 'Hopperr-v4'; did you mean Hopper-v4, Hopper-v5?"
+    assert str(error.value) == (
+        "cannot make environment 'Hopperr-v4': NameNotFound: Environment `Hopperr` doesn't exist. "
+        "Did you mean: `Hopper`?"
+    )
 
 
 # ---------------------------------------------------------------- the policy API, ProcGen scripts

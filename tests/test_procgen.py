@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.harness import ROOT, histogram_tags, load_script, run_dirs, run_script, scalars
+from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, run_script, scalars
 from tests.procgen_fakes import ENV, MARKER, STEP, FakeProcgen
 
 vsop = load_script("vsop_procgen")
@@ -55,7 +55,7 @@ def test_defaults_are_table_8_and_the_protocol():
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_each_script_s_config_holds_its_defaults(name):
     script = SCRIPTS[name]
-    values = script.load_config(str(ROOT / "configs" / "procgen" / f"{name.removesuffix('_procgen')}.toml"))
+    values = preset(script, ROOT / "configs" / "procgen" / f"{name.removesuffix('_procgen')}.toml")
     defaults = script.Args()
     assert {key: getattr(defaults, key) for key in values} == values
     script.validate_args(dataclasses.replace(defaults, **values))
@@ -265,7 +265,8 @@ def test_reward_scaling_by_the_running_std_of_the_discounted_return():
         _, reward, done, _ = envs.step(np.zeros(2, dtype=np.int64))
         live = ~resetting
         returns[live] = returns[live] * 0.9 + 1.0
-        rms.update(returns[live])
+        if live.any():  # at step 12 both envs reset at once
+            rms.update(returns[live])
         expected = np.where(live, np.clip(1.0 / np.sqrt(rms.var + 1e-8), -10, 10), 0.0)
         assert np.allclose(reward, expected)
         returns[done] = 0.0
@@ -331,14 +332,15 @@ def test_a_no_cuda_run_never_initialises_cuda_and_resumes(name, monkeypatch, tmp
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_checkpoints_are_paced_in_steps(name, monkeypatch, tmp_path):
-    # iterations of 16 steps: --checkpoint-every 32 saves after the 2nd and the 4th, and the run's end saves the 5th
+    # iterations of 16 steps: a new run saves at its start, --checkpoint-every 32 after the 2nd and the 4th, and
+    # the run's end saves the 5th
     script = SCRIPTS[name]
     monkeypatch.chdir(tmp_path)
     use_fake_envs(script, monkeypatch)
     saved, save = [], script.save_checkpoint
     monkeypatch.setattr(script, "save_checkpoint", lambda *a, **kw: (saved.append(a[5]), save(*a, **kw)))
     assert script.main(make_args(script, total_timesteps=80, checkpoint_every=32, **SMALL)) == 0
-    assert saved == [32, 64, 80]
+    assert saved == [0, 32, 64, 80]
 
 
 # ---------------------------------------------------------------- runs on EnvPool

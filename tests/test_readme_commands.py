@@ -129,8 +129,8 @@ def check_python(where: str, script: str, flags: list[str]) -> None:
             if path.parent == ROOT:  # a training script
                 module = load_script(path.stem)
                 args = tyro.cli(module.Args, args=flags)
-                if args.config is not None and args.config.startswith("configs/"):
-                    module.load_config(str(ROOT / args.config))
+                if args.config is not None and args.config.startswith("configs/"):  # its keys, checked by tyro
+                    tyro.cli(module.Args, args=[*module.config_flags(str(ROOT / args.config), True), *flags])
             else:
                 module = importlib.import_module(".".join(path.relative_to(ROOT).with_suffix("").parts))
                 with stop_after_parsing():

@@ -51,7 +51,7 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, scri
     agent = module.Agent(11, 3, args)
     optimizer = module.make_optimizer(agent, args)
     random.seed(123), np.random.seed(123), torch.manual_seed(123)  # states that differ from the checkpoint's
-    module.restore_checkpoint(stopped, agent, optimizer, envs)
+    module.restore_checkpoint(stopped, agent, optimizer, envs, str(run_dir))
     assert random.getstate() == stopped["rng"]["python"]
     numpy_state = np.random.get_state()
     assert numpy_state[0] == stopped["rng"]["numpy"][0] and np.array_equal(numpy_state[1], stopped["rng"]["numpy"][1])
@@ -77,29 +77,28 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, scri
     assert "already finished at global_step=3072; nothing to do" in capsys.readouterr().out
 
 
-def test_resuming_with_another_env_names_both_and_a_note_names_what_is_not_carried_over(tmp_path, capsys):
+def test_resuming_with_another_env_or_network_names_the_parameters_that_differ(tmp_path):
     run = tmp_path / "run"
-    saved_run(vsop, run, eval_episodes=3, capture_video=True)
-    capsys.readouterr()
-    args = vsop.parse_args(["--resume", str(run), "--env-id", "InvertedPendulum-v4"])
-    assert capsys.readouterr().err == (
-        "note: the run was started with --capture-video --eval-episodes 3, which --resume does not carry over "
-        "(a setting of each invocation); give it again to keep it\n"
-    )
-    assert vsop.parse_args(["--resume", str(run), "--eval-episodes", "3", "--capture-video"]).eval_episodes == 3
-    assert capsys.readouterr().err == ""
+    saved_run(vsop, run, eval_episodes=3)
     with pytest.raises(vsop.UsageError) as error:
-        vsop.main(args)
-    assert str(error.value) == (
-        f"--resume {run}: the saved network does not match these arguments (the run's Hopper-v4 has observations "
-        "11, actions 3; InvertedPendulum-v4 has observations 4, actions 1)"
-    )
+        vsop.main(vsop.parse_args(["--resume", str(run), "--env-id", "InvertedPendulum-v4"]))
+    message = str(error.value)  # torch's lines, one for each parameter that differs
+    assert message.startswith(f"--resume {run}: the saved network does not fit this script's (size mismatch for ")
+    assert (
+        "; size mismatch for critic.0.layer.weight: copying a param with shape torch.Size([256, 11]) from "
+        "checkpoint, the shape in current model is torch.Size([256, 4]).;"
+    ) in message and "\n" not in message
     with pytest.raises(vsop.UsageError) as error:
         vsop.main(vsop.parse_args(["--resume", str(run), "--width", "64"]))
-    assert str(error.value).endswith(f"(changed: --width 64 (the run's: {vsop.Args().width}))")
+    assert (
+        "size mismatch for critic.0.layer.weight: copying a param with shape torch.Size([256, 11]) from "
+        "checkpoint, the shape in current model is torch.Size([64, 11])."
+    ) in str(error.value)
+    # a setting of each invocation is not taken over from the run (its --eval-episodes 3)
+    assert vsop.parse_args(["--resume", str(run)]).eval_episodes == 0
 
 
-def test_procgen_resuming_with_another_network_names_the_changed_flag(tmp_path):
+def test_procgen_resuming_with_another_network_names_the_parameters_that_differ(tmp_path):
     module = load_script("vsop_procgen")
     args = module.Args(progress=False, cuda=False, compile=False, num_envs=2, num_steps=8, num_minibatches=2)
     args = dataclasses.replace(args, test_envs=False)
@@ -110,6 +109,7 @@ def test_procgen_resuming_with_another_network_names_the_changed_flag(tmp_path):
     with pytest.raises(module.UsageError) as error:
         module.main(module.parse_args(["--resume", str(tmp_path), "--no-spectral-norm"]))
     assert str(error.value) == (
-        f"--resume {tmp_path}: the saved network does not match these arguments "
-        "(changed: --spectral-norm False (the run's: True))"
+        f"--resume {tmp_path}: the saved network does not fit this script's "
+        '(Missing key(s) in state_dict: "torso.6.weight", "torso.6.bias".; Unexpected key(s) in state_dict: '
+        '"torso.6.u", "torso.6.v", "torso.6.layer.weight", "torso.6.layer.bias".)'
     )

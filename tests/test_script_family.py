@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.harness import ROOT, load_script
+from tests.harness import ROOT, load_script, preset
 
 FAMILIES = {family: sorted(ROOT.glob(f"*_{family}.py")) for family in ("continuous", "discrete", "procgen", "envpool")}
 
@@ -59,7 +59,7 @@ ACTION_SPACE_SPECIFIC = {
     "update": "actions as vectors, or as indices",
     "make_env": "ClipAction where there is an action box",
     "make_envs": "the action space the script refuses: all but a Box, or a Box (naming the other script)",
-    "fits_this_script": "the action space of the scripts: Box, or Discrete",
+    "env_spaces": "the discrete scripts register MinAtar's ids first (MinAtar is discrete only)",
     "Policy": "the Gaussian mean clipped to the action box, or the most probable action",
 }
 # (name, script) of SCRIPT_SPECIFIC whose version is the shared one with lines added, and nothing else changed
@@ -141,7 +141,7 @@ def test_shared_names_are_identical(family):
 def test_layout_args_algorithm_main_then_plumbing(family):
     for path in FAMILIES[family]:
         names = list(definitions(path))
-        assert names[:2] == ["SCRIPT", "Args"], f"{path.name} starts with {names[:2]}"
+        assert names[:3] == ["SCRIPT", "ALGORITHM", "Args"], f"{path.name} starts with {names[:3]}"
         plumbing = plumbing_names(path)
         before = names[: names.index(plumbing[0])]
         assert before[-1] == "main", f"{path.name}: main() should close the algorithm part, not {before[-1]}"
@@ -171,8 +171,8 @@ def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
     changed = tmp_path / "a3c_continuous.py"
     changed.write_text(
         a3c.read_text().replace(
-            "    run.start(compiled=gradient_fn is not loss_and_gradient)",
-            "    run.start(compiled=gradient_fn is not loss_and_gradient)  # !",
+            "    writer = run.start(compiled=gradient_fn is not loss_and_gradient)",
+            "    writer = run.start(compiled=gradient_fn is not loss_and_gradient)  # !",
             1,
         )
     )
@@ -185,7 +185,9 @@ def test_the_comparison_finds_a_changed_line(tmp_path):
     """The rule itself: one changed line in a shared function is reported with the scripts on each side."""
     template = ROOT / "vsop_continuous.py"
     copy = tmp_path / "copy_continuous.py"
-    copy.write_text(template.read_text().replace("stamp += 1", "stamp += 2"))
+    copy.write_text(
+        template.read_text().replace("vsop_continuous", "copy_continuous").replace("stamp += 1", "stamp += 2")
+    )
     renamed = tmp_path / "renamed_continuous.py"
     renamed.write_text(template.read_text().replace("vsop_continuous", "renamed_continuous"))
     assert differences([template, renamed]) == []  # the script's own name aside
@@ -199,7 +201,7 @@ def test_each_script_s_config_holds_its_defaults(path):
     """configs/mujoco/{algo}.toml and the script's defaults are both the paper's column: they must agree."""
     script = load_script(path.stem)
     config = ROOT / "configs" / "mujoco" / f"{path.stem.removesuffix('_continuous')}.toml"
-    values = script.load_config(str(config))
+    values = preset(script, config)
     defaults = script.Args()
     assert {key: getattr(defaults, key) for key in values} == values
     script.validate_args(dataclasses.replace(defaults, **values))

@@ -11,7 +11,7 @@ import torch
 from torch.nn.utils.parametrizations import spectral_norm
 
 import tests.envs  # noqa: F401  (registers the test envs)
-from tests.harness import load_script, scalars
+from tests.harness import load_script, preset, scalars
 
 vsop = load_script("vsop_continuous")
 
@@ -52,7 +52,7 @@ def test_config_file_then_command_line(tmp_path):
 
 
 def test_eval_only_defaults_to_ten_episodes(tmp_path):
-    torch.save({"script": "vsop_continuous", "args": {"seed": 4}}, tmp_path / "model.pt")
+    torch.save({"version": 1, "algorithm": "vsop_continuous", "args": {"seed": 4}}, tmp_path / "model.pt")
     resume = ["--eval-only", "--resume", str(tmp_path / "model.pt")]
     assert vsop.parse_args(resume).eval_episodes == 10 and vsop.parse_args(resume).seed == 4
     assert vsop.parse_args([*resume, "--eval-episodes", "3"]).eval_episodes == 3
@@ -89,28 +89,35 @@ def test_lr_schedule_is_linear_and_an_extended_run_continues_it():
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("learnin_rate = 1e-3\n", "unknown key 'learnin_rate'"),
-        ("num_steps = 2.5\n", "num_steps = 2.5 is not of type int"),
-        ('activation = "gelu"\n', "activation = 'gelu' is not of type 'relu' | 'tanh'"),
-        ("thompson = 1\n", "thompson = 1 is not of type bool"),
-        ("num_steps = \n", "malformed config file"),
+        ("learnin_rate = 1e-3\n", "Perhaps you meant:"),
+        ("num_steps = 2.5\n", "Error parsing --num-steps"),
+        ('activation = "gelu"\n', "invalid choice 'gelu' for argument '--activation'"),
+        ("thompson = 1\n", "Unrecognized options: 1"),
     ],
 )
-def test_config_errors_name_the_problem(tmp_path, text, message):
+def test_config_keys_and_values_are_checked_by_tyro(tmp_path, capsys, text, message):
+    """A preset's keys are flags before the user's own: tyro's message, exit 2, and where the flags came from."""
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text)
-    with pytest.raises(vsop.UsageError, match=message.replace("|", r"\|").replace(".", r"\.")):
-        vsop.load_config(str(cfg))
+    with pytest.raises(SystemExit) as exit_:
+        vsop.parse_args(["--config", str(cfg)])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err, err
+    assert f"(the flags before yours are those of {cfg}: --exp-name bad --" in err
 
 
-def test_missing_config_file(tmp_path):
-    with pytest.raises(vsop.UsageError, match="config file not found"):
-        vsop.load_config(str(tmp_path / "nope.toml"))
+def test_a_malformed_or_missing_config_file_is_a_usage_error(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("num_steps = \n")
+    with pytest.raises(vsop.UsageError, match="malformed config file"):
+        preset(vsop, cfg)
+    with pytest.raises(vsop.UsageError, match="cannot read config file .*nope.toml: No such file or directory"):
+        preset(vsop, tmp_path / "nope.toml")
 
 
 @pytest.mark.parametrize("name", ["vsop", "vsop_no_spectral", "vsop_no_thompson", "vsop_no_relu"])
 def test_shipped_configs_load(name):
-    values = vsop.load_config(str(vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml"))
+    values = preset(vsop, vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml")
     args = dataclasses.replace(vsop.Args(), **values)
     vsop.validate_args(args)
     assert args.total_timesteps == 3_000_000 and args.num_steps == 2048
@@ -118,7 +125,7 @@ def test_shipped_configs_load(name):
 
 def test_ablation_configs_are_table_2_columns():
     def cfg(name):
-        return vsop.load_config(str(vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml"))
+        return preset(vsop, vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml")
 
     s = cfg("vsop_no_spectral")
     assert not s["spectral_norm"] and (
@@ -470,15 +477,3 @@ def test_dict_observations_are_flattened_flat_boxes_are_left_alone():
         env = env.env
     assert "FlattenObservation" not in wrappers and "NormalizeObservation" in wrappers
     envs.close()
-
-
-def test_compile_without_a_cpp_compiler_warns_and_runs_uncompiled(monkeypatch, capsys):
-    cpu = torch.device("cpu")
-    assert vsop.compile_gradient(make_args(compile=False), cpu) is vsop.loss_and_gradient
-    assert capsys.readouterr().err == ""
-    monkeypatch.setenv("CXX", "no-such-compiler")
-    assert vsop.compile_gradient(make_args(), cpu) is vsop.loss_and_gradient
-    assert capsys.readouterr().err == (
-        "warning: torch.compile needs the C++ compiler no-such-compiler on the CPU; "
-        "running uncompiled (install it, or pass --no-compile)\n"
-    )
