@@ -1,13 +1,6 @@
 # /// script
 # requires-python = ">=3.11"
-# dependencies = [
-#     "torch>=2.4",
-#     "numpy>=2",
-#     "gymnasium>=1.1",
-#     "tyro>=0.8",
-#     "tensorboard>=2.10",
-#     "tqdm>=4.60",
-# ]
+# dependencies = ["torch>=2.4", "numpy>=2", "gymnasium>=1.1", "tyro>=0.8", "tensorboard>=2.10", "tqdm>=4.60"]
 # ///
 """PPO for discrete actions (any Gymnasium env with a Discrete action space and a Box observation).
 
@@ -464,9 +457,10 @@ def main(args: Args) -> int:
     agent = Agent(obs_dim, act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
     gradient_fn = compile_gradient(args)
-    if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
+    # restores --resume's checkpoint; the summary line, signal handlers, progress
+    writer = run.start(agent, optimizer, envs, compiled=gradient_fn is not loss_and_gradient)
+    if writer is None:  # --eval-only has evaluated, or the run had already finished
         return 0
-    writer = run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, signal handlers, progress
 
     next_obs, _ = envs.reset(seed=args.seed + run.iteration)
     with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
@@ -511,9 +505,6 @@ EXIT_STOPPED = 75
 CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
 # settings of this invocation, never taken over from the run being resumed
 PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes", "capture_video")
-
-
-# ---------------------------------------------------------------- configuration
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -591,9 +582,6 @@ def require(args: Args, names: str, ok, what: str) -> None:
     for name in names.split():
         if not ok(getattr(args, name)):
             raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
-
-
-# ---------------------------------------------------------------- environments
 
 
 def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
@@ -700,9 +688,6 @@ def quiet_library_notices() -> None:
     mujoco.set_mju_user_warning(on_warning)
 
 
-# ---------------------------------------------------------------- checkpoints
-
-
 def env_statistics(envs: gym.vector.VectorEnv, args: Args) -> dict:
     """The running normalisation statistics of every env."""
     stats = {}
@@ -721,15 +706,7 @@ def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
             envs.set_attr(name, [values[0]] * envs.num_envs)
 
 
-def save_checkpoint(
-    path: Path,
-    agent: Agent,
-    optimizer: torch.optim.Optimizer | None,
-    env_stats: dict,
-    args: Args,
-    global_step: int,
-    iteration: int = 0,
-) -> None:
+def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: Args, step: int, iteration: int = 0):
     """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
     statistics of every env (env_statistics). With optimizer=None, a model.pt: the policy alone, to evaluate."""
     state = {
@@ -738,7 +715,7 @@ def save_checkpoint(
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
         "env_statistics": env_stats,
-        "global_step": global_step,
+        "global_step": step,
     }
     if optimizer is not None:
         state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
@@ -754,9 +731,7 @@ def save_checkpoint(
     os.replace(tmp, path)
 
 
-def restore_checkpoint(
-    state: dict, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: gym.vector.VectorEnv, path: str
-) -> None:
+def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: gym.vector.VectorEnv, path: str) -> None:
     """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
     load_network(agent, state, path)
     set_env_statistics(envs, state["env_statistics"])
@@ -804,13 +779,9 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
-# ---------------------------------------------------------------- runs
-
-
 def select_device(args: Args) -> torch.device:
-    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
-    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
-    graph capture at every step) in a run that does not use it."""
+    """CUDA if asked for and available; --no-cuda hides the GPUs from this process and its env workers, or torch's
+    optimisers would initialise CUDA all the same (they look for a CUDA graph capture at every step)."""
     if not args.cuda:
         os.environ["CUDA_VISIBLE_DEVICES"] = ""
         return torch.device("cpu")
@@ -981,9 +952,6 @@ def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], ite
         raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
-# ---------------------------------------------------------------- evaluation
-
-
 class Policy:
     """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
     batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
@@ -1041,9 +1009,6 @@ def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> lis
     return returns
 
 
-# ---------------------------------------------------------------- the run
-
-
 class Run:
     """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
     it resumes, the seeds and device, its checkpoints, signals, progress and its end."""
@@ -1078,33 +1043,26 @@ class Run:
             if not args.eval_only:
                 self.train_video_dir = new_video_dir(self.dir.name, "train", self.global_step)
 
-    def resume(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv) -> bool:
-        """Take over what the run trains, restored from --resume's checkpoint; False if there is nothing to
-        train: --eval-only has evaluated the saved policy, or the run had already finished."""
-        self.agent, self.optimizer, self.envs = agent, optimizer, envs
-        if self.checkpoint is None:
-            return True
-        args, checkpoint = self.args, self.checkpoint
-        try:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
-        except UsageError:
-            envs.close()
-            raise
-        if args.eval_only:
-            envs.close()
-            evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
-            return False
-        if self.iteration >= self.num_iterations:
-            envs.close()
-            print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-            return False
-        return True
-
-    def start(self, compiled: bool) -> SummaryWriter:
-        """The summary line, the learning-rate schedule, wandb, signals, progress, a first checkpoint; returns the
-        run's TensorBoard writer."""
-        args = self.args
-        print_summary(args, self.dir, self.device, compiled, self.checkpoint)
+    def start(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv, compiled: bool):
+        """Take over what the run trains, restored from --resume's checkpoint; then the summary line, the
+        learning-rate schedule, wandb, signals, progress and a first checkpoint. Returns the run's TensorBoard
+        writer, or None if there is nothing to train: --eval-only has evaluated, or the run had already finished."""
+        self.agent, self.optimizer, self.envs, args, checkpoint = agent, optimizer, envs, self.args, self.checkpoint
+        if checkpoint is not None:
+            try:
+                restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
+            except UsageError:
+                envs.close()
+                raise
+            if args.eval_only or self.iteration >= self.num_iterations:
+                envs.close()
+                if args.eval_only:
+                    policy = Policy(agent, args, checkpoint["env_statistics"], self.device)
+                    evaluate(policy, args, self.dir, self.global_step)
+                else:
+                    print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
+                return None
+        print_summary(args, self.dir, self.device, compiled, checkpoint)
         if self.train_video_dir is not None:
             print(f"recording episodes of training env 0 to {self.train_video_dir}/")
         self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)

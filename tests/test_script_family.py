@@ -171,8 +171,8 @@ def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
     changed = tmp_path / "a3c_continuous.py"
     changed.write_text(
         a3c.read_text().replace(
-            "    writer = run.start(compiled=gradient_fn is not loss_and_gradient)",
-            "    writer = run.start(compiled=gradient_fn is not loss_and_gradient)  # !",
+            "    writer = run.start(agent, optimizer, envs, compiled=gradient_fn is not loss_and_gradient)",
+            "    writer = run.start(agent, optimizer, envs, compiled=gradient_fn is not loss_and_gradient)  # !",
             1,
         )
     )
