@@ -32,7 +32,7 @@ def test_defaults_are_the_table_3_a3c_column():
         **dict(adam_eps=3e-6, gamma=0.99, gae_lambda=1.0, num_minibatches=1, update_epochs=1, ent_coef=0.0),
         **dict(vf_coef=0.5, max_grad_norm=0.5, norm_obs=True, norm_reward=True, width=64, activation="tanh"),
     }
-    # README, "Differences from the authors' code", a3c_continuous.py, value-loss coefficient: Table 3's 0.5
+    # docs/differences.md, a3c_continuous.py, value-loss coefficient: Table 3's 0.5
     args = a3c.Args()
     assert {key: getattr(args, key) for key in table_3} == table_3
     assert args.num_workers == 1  # synchronous, as the paper's numbers were made
@@ -40,7 +40,7 @@ def test_defaults_are_the_table_3_a3c_column():
 
 
 def test_every_script_compiles_by_default():
-    """README, "When --compile pays on a CPU": compiled, even A3C's 5-step updates run faster there."""
+    """docs/speed.md, "When --compile pays on a CPU": compiled, even A3C's 5-step updates run faster there."""
     defaults = {path.stem: load_script(path.stem).Args(progress=False).compile for path in ROOT.glob("*_*.py")}
     assert len(defaults) == 16 and all(defaults.values()), defaults
 
@@ -175,7 +175,7 @@ def workers_line(stdout: str) -> list[int]:
 
 @pytest.mark.slow
 def test_asynchronous_workers_share_one_model_stop_on_sigterm_and_resume(tmp_path):
-    # README, "Differences from the authors' code", a3c_continuous.py --num-workers N: Hogwild on the shared model
+    # docs/differences.md, a3c_continuous.py --num-workers N: Hogwild on the shared model
     """Two workers, stopped by SIGTERM after their first checkpoint, then resumed to the end of a new budget."""
     flags = [*FAST, "--num-workers", "2", "--total-timesteps", "1000000", "--checkpoint-every", "500"]
     proc = subprocess.Popen(

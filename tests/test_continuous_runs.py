@@ -76,8 +76,8 @@ def test_two_iterations_write_every_tag(tmp_path, script, env_id, num_envs, extr
     )
     assert "out of date" not in result.stderr and "settotalmass" not in result.stderr + result.stdout
     returns = logged["charts/episodic_return"]
-    # a line per episode with --print-episodes only, as many as were logged (README, "Differences from the
-    # authors' code", every script, printing finished episodes)
+    # a line per episode with --print-episodes only, as many as were logged (docs/differences.md,
+    # every script, printing finished episodes)
     printed = len(returns) if "--print-episodes" in extra else 0
     assert len(returns) > 0 and result.stdout.count("episodic_return=") == printed
     assert all(0 < step <= steps for step, _ in returns)
@@ -388,7 +388,7 @@ def test_classic_control_presets_run_on_pendulum(tmp_path, capsys, config):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_no_clip_action_hands_the_env_the_raw_action(script):
-    """README, "Differences from the authors' code", "action clipping" on Classic Control: with --no-clip-action
+    """docs/differences.md, "action clipping" on Classic Control: with --no-clip-action
     MountainCarContinuous charges its action cost -0.1 a^2 on the raw sample (as the authors' gymnax env does),
     with ClipAction on the clipped one; the force the car feels is clipped either way. Pendulum clips its torque
     before its cost, so there the flag changes nothing."""
@@ -413,7 +413,7 @@ def test_no_clip_action_hands_the_env_the_raw_action(script):
 
 
 def test_classic_control_envs_have_gymnax_s_time_limits():
-    """README, "Differences from the authors' code", "environments" of Classic Control: Gymnasium's four envs end
+    """docs/differences.md, "environments" of Classic Control: Gymnasium's four envs end
     their episodes where gymnax's do (its max_steps_in_episode)."""
     limits = {"CartPole-v1": 500, "Acrobot-v1": 500, "Pendulum-v1": 200, "MountainCarContinuous-v0": 999}
     assert {env_id: vsop.gym.spec(env_id).max_episode_steps for env_id in limits} == limits

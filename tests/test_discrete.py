@@ -181,7 +181,7 @@ def test_classic_preset_on_cartpole_logs_resumes_and_loads(tmp_path, capsys, scr
 
 @pytest.mark.parametrize("name", ["ppo_continuous", "ppo_discrete", "vsppo_continuous", "ppo_procgen"])
 def test_ppo_s_advantage_normalisation_divides_by_the_unbiased_std(name):
-    """README, "Differences from the authors' code", "advantage normalisation": torch's unbiased std (n - 1),
+    """docs/differences.md, "advantage normalisation": torch's unbiased std (n - 1),
     as the authors' torch scripts; their JAX scripts divide by the population std (n)."""
     module = load_script(name)
     ratios, adv = torch.tensor([1.1, 0.9, 1.0, 1.0], dtype=torch.float64), torch.tensor([1.0, 2.0, 3.0, 6.0])

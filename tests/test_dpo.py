@@ -81,8 +81,8 @@ def test_the_drift_is_zero_at_r_1_and_never_negative():
 
 
 def test_the_branch_is_chosen_by_the_normalised_advantage():
-    # advantages (3, 1) normalise to (0.707, -0.707) by torch's unbiased std (README, "Differences from the
-    # authors' code", "advantage normalisation"; the population std would give (1, -1)): the second sample takes
+    # advantages (3, 1) normalise to (0.707, -0.707) by torch's unbiased std (docs/differences.md,
+    # "advantage normalisation"; the population std would give (1, -1)): the second sample takes
     # beta's branch
     ratios, advantages = [1.0, 0.5], [3.0, 1.0]
     normalised = [1 / math.sqrt(2), -1 / math.sqrt(2)]

@@ -34,7 +34,7 @@ TABLE_5 = dict(num_envs=128, gamma=0.99, activation="relu", ent_coef=0.01)
 TABLE_5 = {
     "vsop": dict(TABLE_5, learning_rate=7.5e-4, num_steps=32, gae_lambda=0.82, num_minibatches=16, update_epochs=9),
     "ppo": dict(TABLE_5, learning_rate=9e-4, num_steps=64, gae_lambda=0.7, num_minibatches=8, update_epochs=10),
-    # README, Differences: "GAE lambda" of configs/minatar/a3c.toml: the table's 0.87, not a3c_minatar.py's 0.866
+    # docs/differences.md: "GAE lambda" of configs/minatar/a3c.toml: the table's 0.87, not a3c_minatar.py's 0.866
     "a3c": dict(TABLE_5, learning_rate=7e-4, num_steps=4, gae_lambda=0.87, num_minibatches=2, update_epochs=1),
     "dpo": dict(TABLE_5, learning_rate=1e-3, num_steps=16, gae_lambda=0.7, num_minibatches=8, update_epochs=6),
 }
@@ -80,7 +80,7 @@ def test_a_minatar_id_without_the_package_is_a_one_line_error(monkeypatch):
 
 @pytest.mark.slow
 def test_the_envs_are_gymnax_s_and_a_short_run_of_the_vsop_preset_on_breakout(tmp_path, capsys):
-    """README, Differences: "MinAtar envs". The minatar package's MinAtar/{game}-v1 with gymnax's settings: the
+    """docs/differences.md: "MinAtar envs". The minatar package's MinAtar/{game}-v1 with gymnax's settings: the
     minimal action set, no sticky actions, episodes cut at 1000 steps (Freeway ends its own at 2500). Then
     configs/minatar/vsop.toml on MinAtar/Breakout-v1 with 4 envs: two iterations, the usual tags, an evaluation
     episode; the run folder is runs/MinAtar_Breakout-v1__..., in runs/ itself as every run's."""

@@ -131,9 +131,9 @@ def test_load_policy_refuses_another_script_s_run_with_the_command_line_s_error(
 
 
 def test_the_readme_s_policy_example_runs_one_episode(tmp_path, monkeypatch):
-    """The lines of the README that load a policy and run an episode in plain Gymnasium, as written there."""
+    """The lines of docs/checkpoints.md that load a policy and run an episode in plain Gymnasium, as written there."""
     saved_run(vsop, tmp_path / "runs" / "Hopper-v4__vsop_continuous__1__1700000000")
-    readme = (ROOT / "README.md").read_text()
+    readme = (ROOT / "docs" / "checkpoints.md").read_text()
     example = readme[readme.index("```python\nimport gymnasium") + len("```python\n") :]
     example = example[: example.index("```")]
     monkeypatch.chdir(tmp_path)

@@ -32,7 +32,7 @@ TABLE_3 = {
     },
     "vsppo": {
         **dict(total_timesteps=3_000_000, num_envs=1, num_steps=2048, learning_rate=2.5e-4, anneal_lr=True),
-        # README, "Differences from the authors' code", vsppo_continuous.py: Table 3's False for both
+        # docs/differences.md, vsppo_continuous.py: Table 3's False for both
         **dict(adam_eps=1e-8, gamma=0.99, gae_lambda=0.89, num_minibatches=64, update_epochs=9, norm_adv=False),
         **dict(clip_coef=0.2, clip_vloss=False, ent_coef=0.0, vf_coef=0.5, max_grad_norm=2.1, norm_obs=True),
         **dict(norm_reward=True, width=256, activation="relu", target_kl=None, dropout_rate=0.035),

@@ -1,4 +1,4 @@
-"""Every command of README.md and benchmark/README.md runs as a reader would type it.
+"""Every command of README.md, the docs/ pages and benchmark/README.md runs as a reader would type it.
 
 The bash blocks run in bash with an empty PATH, so that no program starts: each command is recorded instead,
 after bash has expanded its variables, loops and line continuations. Then each `uv run python SCRIPT ...`
@@ -26,7 +26,7 @@ import tyro
 
 from tests.harness import ROOT, load_script
 
-READMES = [ROOT / "README.md", ROOT / "benchmark" / "README.md"]
+READMES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "benchmark" / "README.md"]
 RECORDER = r"""
 command_not_found_handle() { printf '%s\0' "$@" >> "$RECORD"; printf '\n\0' >> "$RECORD"; return 0; }
 """
@@ -194,6 +194,6 @@ def check_command(where: str, argv: list[str], pip_block: bool, folder: Path) ->
 def test_every_command_of_the_readme_parses(tmp_path, readme):
     commands = commands_of(readme, tmp_path)
     checked = [argv for _, argv, _ in commands if argv[0] == "uv" and after_uv_run(argv)[0] in ("python", "bash")]
-    assert len(checked) >= 5  # the README's commands were found
+    assert checked  # the page's commands were found
     for where, argv, pip_block in commands:
         check_command(where, argv, pip_block, tmp_path)

@@ -37,10 +37,10 @@ def test_defaults_are_the_table_3_rmpg_column():
     agent = rmpg.Agent(3, 1, make_args())
     assert sum(isinstance(m, rmpg.SpectralNorm) for m in agent.modules()) == 4
     assert not any(isinstance(net[-1], rmpg.SpectralNorm) for net in (agent.critic, agent.actor_mean))
-    # README, "Differences from the authors' code", rmpg_continuous.py, value coefficient: it multiplies the
+    # docs/differences.md, rmpg_continuous.py, value coefficient: it multiplies the
     # critic's loss (Table 3's 0.5); theirs is parsed and unused
     assert args.vf_coef == 0.5
-    # README, "Differences from the authors' code", rmpg_continuous.py, gradient clipping: Table 3's 6.4,
+    # docs/differences.md, rmpg_continuous.py, gradient clipping: Table 3's 6.4,
     # applied to each network (the equivalence test's plain update clips each network at it)
     assert args.max_grad_norm == 6.4
     optimizer = rmpg.make_optimizer(rmpg.Agent(3, 1, make_args()), args)

@@ -34,7 +34,7 @@ def test_defaults_are_table_3_vsop_column():
         0.025,
         2048,
     )
-    # README, "Differences from the authors' code", vsop_continuous.py, value-loss coefficient: Table 3's 0.5
+    # docs/differences.md, vsop_continuous.py, value-loss coefficient: Table 3's 0.5
     assert (a.vf_coef, a.ent_coef, a.anneal_lr, a.norm_obs, a.norm_reward) == (0.5, 0.0, True, True, True)
     assert a.spectral_norm and a.thompson and a.relu_advantage and not a.bootstrap_truncated
     assert a.env_id == "HalfCheetah-v4"
@@ -275,7 +275,7 @@ def test_spectral_norm_of_normalised_weight_converges_to_one():
 
 
 def test_fixed_spectral_norm_runs_one_power_iteration_on_entry():
-    # README, "Differences from the authors' code", spectral normalisation in a rollout: one power iteration
+    # docs/differences.md, spectral normalisation in a rollout: one power iteration
     torch.manual_seed(0)
     layer = vsop.SpectralNorm(torch.nn.Linear(6, 4))
     with torch.no_grad():
