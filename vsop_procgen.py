@@ -1,14 +1,7 @@
 # /// script
 # requires-python = ">=3.11"
-# dependencies = [
-#     "torch>=2.4",
-#     "numpy>=2",
-#     "tyro>=0.8",
-#     "tensorboard>=2.10",
-#     "tqdm>=4.60",
-#     "gymnasium>=1.1",
-#     "envpool>=1.2.5",
-# ]
+# dependencies = ["torch>=2.4", "numpy>=2", "tyro>=0.8", "tensorboard>=2.10", "tqdm>=4.60", "gymnasium>=1.1",
+#     "envpool>=1.2.5"]
 # ///
 """VSOP for ProcGen (EnvPool): the generalisation benchmark of the paper's Appendix E.3 and Table 8.
 
@@ -632,9 +625,9 @@ def main(args: Args) -> int:
     agent = Agent(envs.num_actions, args).to(run.device)
     optimizer = make_optimizer(agent, args)
     gradient_fn = compile_gradient(args)
-    if not run.resume(agent, optimizer, envs, test_envs):  # the run had already finished
+    writer = run.start(agent, optimizer, envs, test_envs, gradient_fn is not loss_and_gradient)  # resumes; summary line
+    if writer is None:  # the run had already finished
         return 0
-    writer = run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, signal handlers, progress
 
     envs.reset()
     if test_envs is not None:
@@ -673,21 +666,15 @@ class Diverged(Exception):
     """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
 
 
-# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
-# try again later); a finished run exits 0, so a grid runner knows which runs to resume
-EXIT_STOPPED = 75
+EXIT_STOPPED = 75  # a run that a signal stopped, its checkpoint written (sysexits' EX_TEMPFAIL: try again later)
 CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
 # settings of this invocation, never taken over from the run being resumed
 PER_INVOCATION = ("config", "resume", "progress", "print_episodes")
 
 
-# ---------------------------------------------------------------- configuration
-
-
 def parse_args(argv: list[str] | None = None) -> Args:
     """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
-    keys become flags before the user's own, so that tyro checks them; a new run with --config takes the file's
-    name as its default exp name."""
+    keys become flags before the user's own, so that tyro checks them; a new run takes its name as exp name."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
@@ -709,8 +696,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def config_flags(path: str, new_run: bool) -> list[str]:
-    """The keys of a TOML file of Args fields as command-line flags: `key = value` is --key value, and a boolean
-    is --key or --no-key."""
+    """A TOML file of Args fields as flags: `key = value` is --key value, and a boolean is --key or --no-key."""
     try:
         with open(path, "rb") as f:
             values = tomllib.load(f)
@@ -760,36 +746,27 @@ def require(args: Args, names: str, ok, what: str) -> None:
             raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
 
 
-# ---------------------------------------------------------------- environments
-
-
 class EnvPoolVector:
-    """An EnvPool vector env (its Gymnasium API), with its reset steps marked and its rewards scaled.
-
-    EnvPool resets a finished env on that env's next step: the action is ignored and the step returns the
-    first observation of a new episode. `resetting` marks the envs whose next step is such a reset step; it
-    is no transition, so it is neither counted in an episode nor scaled, and the rollout leaves it out.
-    With scale_rewards, rewards are divided by the running std of the discounted return (as Gymnasium's
-    NormalizeReward, over all envs) and clipped to +-10. Episode returns and lengths are the raw ones.
-    """
+    """An EnvPool vector env (its Gymnasium API), with its reset steps marked and its rewards scaled. EnvPool resets
+    a finished env on that env's next step: the action is ignored and the step returns the first observation of a
+    new episode. `resetting` marks the envs whose next step is such a reset step; it is no transition, so it is
+    neither counted in an episode nor scaled, and the rollout leaves it out. With scale_rewards, rewards are divided
+    by the running std of the discounted return (as Gymnasium's NormalizeReward, over all envs) and clipped to +-10.
+    Episode returns and lengths are the raw ones."""
 
     def __init__(self, env, num_envs: int, gamma: float, scale_rewards: bool):
         self.env, self.num_envs, self.gamma, self.scale_rewards = env, num_envs, gamma, scale_rewards
         self.num_actions = int(env.action_space.n)
         self.return_rms = RunningMeanStd()
-        self.obs = None
 
-    def reset(self) -> np.ndarray:
+    def reset(self) -> None:
         self.obs, _ = self.env.reset()
-        E = self.num_envs
-        self.resetting = np.zeros(E, dtype=bool)
-        self.episode_return, self.episode_length = np.zeros(E), np.zeros(E, dtype=np.int64)
-        self.discounted_return = np.zeros(E)
-        return self.obs
+        self.resetting = np.zeros(self.num_envs, dtype=bool)
+        self.episode_return, self.discounted_return = np.zeros(self.num_envs), np.zeros(self.num_envs)
+        self.episode_length = np.zeros(self.num_envs, dtype=np.int64)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[int, float, int]]]:
-        """Returns the observations, the (scaled) rewards, the ends of episodes and the finished episodes'
-        (env, return, length); on a reset step the reward is 0 and no episode ends."""
+        """Observations, (scaled) rewards, ends of episodes, and the finished episodes' (env, return, length)."""
         self.obs, reward, terminated, truncated, _ = self.env.step(actions)
         valid = ~self.resetting
         done = (np.asarray(terminated) | np.asarray(truncated)) & valid
@@ -812,24 +789,17 @@ class EnvPoolVector:
 
 
 def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = False) -> EnvPoolVector:
-    """num_envs envs of the game on num_levels levels from start_level (0: the full distribution); env i
-    has the seed seed + i."""
+    """num_envs envs of the game on num_levels levels from start_level (0: all levels); env i has the seed seed + i."""
     try:
         import envpool
     except ModuleNotFoundError:
         raise UsageError("ProcGen needs EnvPool: pip install envpool (with uv: uv run --extra procgen ...)") from None
     task_id = f"{args.env_id.capitalize()}{args.distribution_mode.capitalize()}-v0"
+    levels = {"num_levels": num_levels, "start_level": args.start_level if num_levels else 0}
     try:
-        env = envpool.make_gymnasium(
-            task_id,
-            num_envs=args.num_envs,
-            seed=seed,
-            num_levels=num_levels,
-            start_level=args.start_level if num_levels else 0,
-        )
+        env = envpool.make_gymnasium(task_id, num_envs=args.num_envs, seed=seed, **levels)
     except ImportError as e:
-        # EnvPool 1.2.5 says "EnvPool Procgen requires the system Qt 5 runtime ..." and names the dev packages;
-        # the loader's own error, its cause, names the library that is missing
+        # EnvPool 1.2.5's message names dev packages; its cause, the loader's error, names the missing library
         if "Qt 5" in str(e) or "libQt5" in str(e):
             raise UsageError(
                 f"EnvPool's ProcGen needs the Qt 5 runtime ({e.__cause__ or e}); on Debian or Ubuntu: "
@@ -839,45 +809,31 @@ def make_envs(args: Args, num_levels: int, seed: int, scale_rewards: bool = Fals
     return EnvPoolVector(env, args.num_envs, args.gamma, scale_rewards)
 
 
-# ---------------------------------------------------------------- checkpoints
-
-
-def save_checkpoint(
-    path: Path,
-    agent: Agent,
-    optimizer: torch.optim.Optimizer | None,
-    envs: EnvPoolVector,
-    args: Args,
-    global_step: int,
-    iteration: int = 0,
-) -> None:
-    """Write atomically: a run killed while saving keeps its previous checkpoint. The env statistics are those of
-    the reward scaling. With optimizer=None, a model.pt: the policy alone."""
+def save_checkpoint(path: Path, agent: Agent, optimizer, envs: EnvPoolVector, args: Args, step: int, iteration=0):
+    """Write atomically, if the parameters are finite (Diverged if not): a run killed while saving keeps its previous
+    checkpoint. The env statistics are those of the reward scaling. With optimizer=None, a model.pt: the policy."""
+    if not all(torch.isfinite(p).all() for p in agent.parameters()):
+        raise Diverged(f"non-finite parameters at iteration {iteration}")
     state = {
         "version": CHECKPOINT_VERSION,
         "algorithm": ALGORITHM,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
         "env_statistics": {"return_rms": dict(vars(envs.return_rms))} if args.norm_reward else {},
-        "global_step": global_step,
+        "global_step": step,
     }
     if optimizer is not None:
         state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
-        state["rng"] = {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": torch.get_rng_state(),
-            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
-            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
-        }
+        state["rng"] = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+        # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+        state["rng"]["cuda"] = torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
 
 
 def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; one that does not fit this script's (edited code, other flags) is a
-    UsageError with torch's lines, which name the parameters and their shapes."""
+    """The saved network into agent; one that does not fit (edited code, flags) is a UsageError with torch's lines."""
     try:
         agent.load_state_dict(state["agent"])
     except RuntimeError as e:
@@ -906,53 +862,25 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
-class Policy:
-    """A trained policy, for use in Python: numpy observations in (one [3, 64, 64] frame of bytes, or a batch),
-    numpy actions out. The network acts in eval mode (no dropout), as on the test envs; deterministic=True
-    takes the most probable action, False samples one. load_policy reads one from a run."""
-
-    def __init__(self, agent: Agent, device: torch.device):
-        self.agent, self.device = agent.eval(), device
-
-    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        obs = np.asarray(obs)
-        with torch.inference_mode():
-            x = torch.as_tensor(obs.reshape((-1,) + obs.shape[-3:]), device=self.device)
-            action = self.agent.actor(self.agent.features(x)).argmax(-1) if deterministic else self.agent.act(x)[0]
-        return action.cpu().numpy().reshape(obs.shape[:-3])
-
-
-def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another algorithm, or
-    of a network that does not fit, is refused with the error of the command line, as a UsageError)."""
+def load_policy(path: str, device: str | torch.device = "cpu"):
+    """The policy of a run (its model.pt, checkpoint.pt or folder) for Python: numpy observations in (one [3, 64, 64]
+    frame of bytes, or a batch), numpy actions out, the network in eval mode (no dropout) as on the test envs;
+    deterministic=True takes the most probable action, False samples one. A file of another algorithm, or of a
+    network that does not fit, is refused with the command line's error (a UsageError)."""
     _, state = load_checkpoint(path)
     known = {f.name for f in dataclasses.fields(Args)}
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
-    agent = Agent(state["agent"]["actor.weight"].shape[0], args).to(device)
+    agent = Agent(state["agent"]["actor.weight"].shape[0], args).to(device).eval()
     load_network(agent, state, path)
-    return Policy(agent, torch.device(device))
 
+    def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        with torch.inference_mode():
+            x = torch.as_tensor(obs.reshape((-1,) + obs.shape[-3:]), device=device)
+            action = agent.actor(agent.features(x)).argmax(-1) if deterministic else agent.act(x)[0]
+        return action.cpu().numpy().reshape(obs.shape[:-3])
 
-# ---------------------------------------------------------------- runs
-
-
-def select_device(args: Args) -> torch.device:
-    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and its env workers, before
-    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
-    graph capture at every step) in a run that does not use it."""
-    if not args.cuda:
-        os.environ["CUDA_VISIBLE_DEVICES"] = ""
-        return torch.device("cpu")
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder (the env id is one of
-    GAMES: nothing in it that a file system or scp mishandles)."""
-    stamp = int(time.time())
-    while Path("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
-        stamp += 1
-    return f"{args.env_id}__{args.exp_name}__{args.seed}__{stamp}"
+    return policy
 
 
 class StopRequest:
@@ -979,46 +907,6 @@ class StopRequest:
             raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
 
 
-class Progress:
-    """tqdm's bar on a terminal (--progress), a plain line otherwise; also measures the SPS, from the end of the
-    first iteration of this invocation on: that iteration includes torch.compile's compilation."""
-
-    def __init__(self, args: Args, num_iterations: int, global_step: int):
-        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
-        self.returns = collections.deque(maxlen=20)
-        self.start = None  # (time, global_step) at the end of the first iteration
-        self.bar = tqdm(total=self.total_steps, initial=global_step, unit="step", disable=not args.progress)
-
-    def print(self, message: str) -> None:
-        if self.bar.disable:
-            print(message, flush=True)
-        else:
-            self.bar.write(message)
-
-    def iteration(self, iteration: int, global_step: int) -> int | None:
-        """The end of an iteration, shown; returns the SPS so far (None at the first one)."""
-        if self.start is None:
-            self.start = (time.time(), global_step)
-        elapsed, steps = time.time() - self.start[0], global_step - self.start[1]
-        sps = int(steps / elapsed) if steps else None
-        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
-        self.bar.update(global_step - self.bar.n)
-        self.bar.set_postfix_str(f"mean_return={mean_return}")
-        if self.bar.disable:
-            eta = datetime.timedelta(seconds=(self.total_steps - global_step) // sps) if sps else "n/a"
-            self.print(
-                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
-                f"mean_return(last 20)={mean_return}, ETA={eta}"
-            )
-        return sps
-
-
-def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
-    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): checkpoints
-    are paced in steps, whatever the number of steps an iteration takes."""
-    return every > 0 and global_step // every > (global_step - steps) // every
-
-
 def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
     """One line before training: what runs, where its logs go, and how."""
     config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
@@ -1036,15 +924,6 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
     )
     if checkpoint is not None:
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
-
-
-def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
-    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration. A
-    resumed run continues the line from its last learning rate: a larger --total-timesteps stretches the rest."""
-    start_iteration, start_lr = 1, args.learning_rate
-    if checkpoint is not None and checkpoint["iteration"] > 0:
-        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
-    return lambda iteration: start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
 
 
 def explained_variance(batch: Batch) -> float:
@@ -1065,31 +944,33 @@ class Run:
             if "optimizer" not in self.checkpoint:
                 raise UsageError(f"--resume {args.resume}: a saved model, not a checkpoint")
             self.dir = checkpoint_path.parent
-        else:
-            self.dir = Path("runs", new_run_name(args))
+        else:  # runs/{env_id}__{exp_name}__{seed}__{time}, never an existing run's folder
+            name, stamp = f"{args.env_id}__{args.exp_name}__{args.seed}__", int(time.time())
+            while Path("runs", f"{name}{stamp}").exists():
+                stamp += 1
+            self.dir = Path("runs", f"{name}{stamp}")
         self.checkpoint_path = self.dir / "checkpoint.pt"
         self.batch_size = args.num_envs * args.num_steps
         self.num_iterations = args.total_timesteps // self.batch_size
-        # at the end of the last iteration done
-        self.global_step = self.checkpoint["global_step"] if self.checkpoint else 0
-        self.iteration = self.checkpoint["iteration"] if self.checkpoint else 0
+        saved = self.checkpoint or {"global_step": 0, "iteration": 0}  # at the end of the last iteration done
+        self.global_step, self.iteration = saved["global_step"], saved["iteration"]
         random.seed(args.seed)
         np.random.seed(args.seed)
         torch.manual_seed(args.seed)
         torch.backends.cudnn.deterministic = args.torch_deterministic
         torch.set_num_threads(args.torch_threads)
-        self.device = select_device(args)
+        if not args.cuda:  # hidden from the env workers too; torch's optimisers would initialise CUDA all the same
+            os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
-    def resume(
-        self, agent: Agent, optimizer: torch.optim.Optimizer, envs: EnvPoolVector, test_envs: EnvPoolVector | None
-    ) -> bool:
-        """Take over what the run trains, restored from --resume's checkpoint; False if there is nothing to
-        train: the run had already finished."""
+    def start(self, agent: Agent, optimizer, envs: EnvPoolVector, test_envs: EnvPoolVector | None, compiled: bool):
+        """Take over what the run trains, restored from --resume's checkpoint; the summary line, the learning rate,
+        wandb, signals, progress, a first checkpoint. Returns the TensorBoard writer; None if the run had finished."""
+        args, state = self.args, self.checkpoint
         self.agent, self.optimizer, self.envs = agent, optimizer, envs
         self.all_envs = [envs] if test_envs is None else [envs, test_envs]
-        if self.checkpoint is not None:  # what save_checkpoint wrote
-            state = self.checkpoint
-            load_network(agent, state, self.args.resume)
+        if state is not None:  # what save_checkpoint wrote
+            load_network(agent, state, args.resume)
             vars(envs.return_rms).update(state["env_statistics"].get("return_rms", {}))
             optimizer.load_state_dict(state["optimizer"])
             random.setstate(state["rng"]["python"])
@@ -1097,19 +978,18 @@ class Run:
             torch.set_rng_state(state["rng"]["torch"])
             if torch.cuda.is_initialized() and state["rng"]["cuda"] is not None:  # the run uses a GPU, as it did
                 torch.cuda.set_rng_state(state["rng"]["cuda"])
-        if self.iteration < self.num_iterations:
-            return True
-        print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-        for vector_env in self.all_envs:
-            vector_env.close()
-        return False
-
-    def start(self, compiled: bool) -> SummaryWriter:
-        """The summary line, the learning-rate schedule, wandb, signals, progress, a first checkpoint; returns the
-        run's TensorBoard writer."""
-        args = self.args
-        print_summary(args, self.dir, self.device, compiled, self.checkpoint)
-        self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
+            if self.iteration >= self.num_iterations:
+                print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
+                for vector_env in self.all_envs:
+                    vector_env.close()
+                return None
+        print_summary(args, self.dir, self.device, compiled, state)
+        # the learning rate under --anneal-lr: linear, reaching 0 just after the last iteration; a resumed run continues
+        # the line from its last learning rate (a larger --total-timesteps stretches the rest)
+        first, lr, n = 1, args.learning_rate, self.num_iterations
+        if state is not None and self.iteration > 0:
+            first, lr = self.iteration, optimizer.param_groups[0]["lr"]
+        self.lr_at = lambda iteration: lr * (n + 1 - iteration) / (n + 1 - first)
         if args.track:
             import wandb
 
@@ -1124,69 +1004,71 @@ class Run:
                 save_code=True,
             )
         # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
-        self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
-        if self.checkpoint is None:
-            self.writer.add_text(
-                "hyperparameters",
-                "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-            )
+        self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if state else None)
+        if state is None:
+            table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
-                self.save_checkpoint(0)
+                save_checkpoint(self.checkpoint_path, agent, optimizer, envs, args, 0)
         self.stop = StopRequest(self.checkpoint_path)
-        self.progress = Progress(args, self.num_iterations, self.global_step)
+        total = self.num_iterations * self.batch_size  # the progress: tqdm's bar with --progress, else plain lines
+        self.bar = tqdm(total=total, initial=self.global_step, unit="step", disable=not args.progress)
+        self.returns = collections.deque(maxlen=20)  # of the last training episodes
+        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.print = self.bar.write if args.progress else lambda message: print(message, flush=True)
         return self.writer
 
     def on_episode(self, kind: str, step: int, episodic_return: float, length: int) -> None:
-        """An episode that ended at the rollout's step `step` of the iteration under way; kind: "charts" for a
-        training episode, "test" for one of the test envs."""
+        """An episode that ended at the rollout's step `step` of this iteration; kind: "charts" (training) or "test"."""
         episode_step = self.global_step + min(step + 1, self.args.num_steps) * self.args.num_envs
         self.writer.add_scalar(f"{kind}/episodic_return", episodic_return, episode_step)
         self.writer.add_scalar(f"{kind}/episodic_length", length, episode_step)
         if kind == "charts":
             if self.args.print_episodes:
-                self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-            self.progress.returns.append(episodic_return)
+                self.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+            self.returns.append(episodic_return)
 
     def end_iteration(self, iteration: int) -> bool:
-        """Shows the progress and logs the SPS, checkpoints every checkpoint_every steps; True if a signal asked
-        the run to stop (its checkpoint is then saved)."""
+        """The progress, the SPS and the checkpoints of an iteration's end; True if a signal stopped the run (saved)."""
         args, step, last = self.args, self.global_step, iteration == self.num_iterations
         self.iteration = iteration
         stopping = self.stop.requested and not last
-        sps = self.progress.iteration(iteration, step)
+        # the SPS from the end of this invocation's first iteration on: that one includes torch.compile's compilation
+        self.sps_start = self.sps_start or (time.time(), step)
+        elapsed, steps = time.time() - self.sps_start[0], step - self.sps_start[1]
+        sps = int(steps / elapsed) if steps else None
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        self.bar.update(step - self.bar.n)
+        self.bar.set_postfix_str(f"mean_return={mean_return}")
+        if self.bar.disable:
+            eta = datetime.timedelta(seconds=(self.bar.total - step) // sps) if sps else "n/a"
+            self.print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={step}, SPS={sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}"
+            )
         if sps is not None:
             self.writer.add_scalar("charts/SPS", sps, step)
-        if stopping or (
-            args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
-        ):
-            self.save_checkpoint(iteration)
+        every = args.checkpoint_every  # in steps: when this iteration's steps passed a multiple of it
+        if stopping or (every and (last or step // every > (step - self.batch_size) // every)):
+            save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, self.envs, args, step, iteration)
         if stopping:
-            self.progress.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            self.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
                 f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
                 f"continue with --resume {self.dir}"
             )
         return stopping
 
-    def save_checkpoint(self, iteration: int) -> None:
-        """The training checkpoint, if the parameters are finite (Diverged if not: the last one stays)."""
-        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
-            raise Diverged(f"non-finite parameters at iteration {iteration}")
-        save_checkpoint(
-            self.checkpoint_path, self.agent, self.optimizer, self.envs, self.args, self.global_step, iteration
-        )
-
     @contextlib.contextmanager
     def guard(self):
-        """Around the training loop: a Diverged names the last checkpoint, which holds finite parameters; the
-        progress, the writer and the envs are closed however the loop ends."""
+        """Around the training loop: a Diverged names the last checkpoint; the bar, the writer and the envs close."""
         try:
             yield
         except Diverged as e:
             kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
             raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
         finally:
-            self.progress.bar.close()
+            self.bar.close()
             self.writer.close()
             for vector_env in self.all_envs:
                 vector_env.close()
@@ -1195,20 +1077,17 @@ class Run:
         """The end of a finished run: model.pt with --save-model, and a line that says where everything went."""
         args, step = self.args, self.global_step
         if args.save_model:
-            save_checkpoint(self.dir / "model.pt", self.agent, None, self.envs, args, step)
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.envs, args, step, self.iteration)
             print(f"model saved to {self.dir / 'model.pt'}")
-        # the last line: its steps, its mean return, and what it left where
-        returns = self.progress.returns
-        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
+        mean = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
 
 def compile_gradient(args: Args):
-    """loss_and_gradient, compiled with torch.compile unless --no-compile: the loss, the backward pass and the
-    clipping in one graph (the optimiser's step stays out: torch.optim breaks a graph). Where the first call fails
-    (torch.compile needs a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and
-    loss_and_gradient uncompiled from then on."""
+    """loss_and_gradient under torch.compile unless --no-compile: the loss, the backward pass and the clipping in one
+    graph (the optimiser's step stays out: torch.optim breaks a graph). If the first call fails (torch.compile needs
+    a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and uncompiled from then on."""
     if not args.compile:
         return loss_and_gradient
     import torch._inductor.config
@@ -1247,12 +1126,9 @@ def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], ite
 if __name__ == "__main__":
     try:
         sys.exit(main(parse_args()))
-    except UsageError as e:
+    except (UsageError, Diverged) as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except Diverged as e:
-        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
-        sys.exit(3)
+        sys.exit(2 if isinstance(e, UsageError) else 3)
     except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
         print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

@@ -208,7 +208,7 @@ def test_no_reset_step_enters_the_batch(name):
             for i in range(args.num_steps - 1):
                 assert t[i + 1, e] == (0 if batch.dones[i, e] else t[i, e] + 1)
     assert envs.env.reset_steps > 0
-    # episodes report their raw returns and lengths, once each: README, "Differences from the authors' code",
+    # episodes report their raw returns and lengths, once each: docs/differences.md,
     # episodes logged (every one) and environments (EnvPool's reset steps left out)
     assert episodes and all(kind == "charts" and ret == length for kind, ret, length in episodes)
     assert sorted({length for _, _, length in episodes}) == [3, 5, 7]

@@ -125,7 +125,7 @@ def fake_envs(script, lengths):
 
 
 def test_vsop_gae_values_are_deterministic_by_default_and_posterior_samples_with_the_flag():
-    # README, "Differences from the authors' code" (note under the table): the authors' loop leaves the network
+    # docs/differences.md (note under the table): the authors' loop leaves the network
     # in eval mode after each step's test-env action, so the values behind the published curves had no dropout
     args = make_args(vsop, num_envs=2, num_steps=6, dropout_rate=0.5)
     torch.manual_seed(0)
@@ -146,7 +146,7 @@ def test_vsop_gae_values_are_deterministic_by_default_and_posterior_samples_with
 
 
 def test_vsop_update_takes_one_torso_pass_per_minibatch():
-    # README, "Differences from the authors' code", vsop_procgen.py, torso passes: one pass gives log pi, the
+    # docs/differences.md, vsop_procgen.py, torso passes: one pass gives log pi, the
     # entropy and V, so the actor's and the critic's losses share one dropout mask (the authors' code: two passes)
     args = make_args(vsop, num_envs=2, num_steps=4, num_minibatches=2, update_epochs=1)
     agent = vsop.Agent(15, args)
@@ -159,7 +159,7 @@ def test_vsop_update_takes_one_torso_pass_per_minibatch():
 
 
 def test_vsop_no_thompson_acts_with_dropout_off():
-    # README, "Differences from the authors' code", vsop_procgen.py, --no-thompson: training actions with dropout off
+    # docs/differences.md, vsop_procgen.py, --no-thompson: training actions with dropout off
     args = make_args(vsop, num_envs=2, num_steps=3, thompson=False)
     agent = vsop.Agent(15, args)
     modes = []
@@ -170,7 +170,7 @@ def test_vsop_no_thompson_acts_with_dropout_off():
 
 
 def test_procgen_optimiser_eps_is_adam_eps_also_with_weight_decay():
-    # README, "Differences from the authors' code", vsop_procgen.py, Adam's eps: --adam-eps (1e-5) also for AdamW
+    # docs/differences.md, vsop_procgen.py, Adam's eps: --adam-eps (1e-5) also for AdamW
     optimizer = vsop.make_optimizer(vsop.Agent(15, make_args(vsop)), make_args(vsop, num_weight_decay=1000.0))
     assert optimizer.param_groups[0]["eps"] == 1e-5 and optimizer.param_groups[0]["weight_decay"] > 0
 
@@ -349,7 +349,7 @@ def test_one_iteration_equals_the_reference(name):
 
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_training_and_test_envs_are_seeded_from_the_seed(name, monkeypatch, tmp_path):
-    # README, "Differences from the authors' code", both ProcGen scripts, env seeds: from --seed (the authors'
+    # docs/differences.md, both ProcGen scripts, env seeds: from --seed (the authors'
     # ProcgenEnv draws a fresh seed per run); levels as theirs: 200 from level 0 for training, all for testing
     script = SCRIPTS[name]
     monkeypatch.chdir(tmp_path)
