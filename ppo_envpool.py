@@ -1,13 +1,6 @@
 # /// script
 # requires-python = ">=3.11"
-# dependencies = [
-#     "torch>=2.4",
-#     "numpy>=2",
-#     "envpool>=1.2.5",
-#     "tyro>=0.8",
-#     "tensorboard>=2.10",
-#     "tqdm>=4.60",
-# ]
+# dependencies = ["torch>=2.4", "numpy>=2", "envpool>=1.2.5", "tyro>=0.8", "tensorboard>=2.10", "tqdm>=4.60"]
 # ///
 """PPO on thousands of MuJoCo envs at once (EnvPool): the massively parallel regime of the paper's Table 6.
 
@@ -36,7 +29,6 @@ import importlib.util
 import math
 import os
 import random
-import re
 import signal
 import sys
 import time
@@ -472,9 +464,9 @@ def main(args: Args) -> int:
     agent = Agent(envs.obs_dim, envs.act_dim, args).to(run.device)
     optimizer = make_optimizer(agent, args)
     gradient_fn = compile_gradient(args)
-    if not run.resume(agent, optimizer, envs):  # --eval-only has evaluated, or the run had already finished
-        return 0
-    run.start(compiled=gradient_fn is not loss_and_gradient)  # the summary line, logs, signals, progress, checkpoint 0
+    # restores --resume's checkpoint; the summary line, logs, signals, progress, checkpoint 0
+    if not run.start(agent, optimizer, envs, compiled=gradient_fn is not loss_and_gradient):
+        return 0  # --eval-only has evaluated, or the run had already finished
 
     envs.reset()
     with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
@@ -499,12 +491,9 @@ def main(args: Args) -> int:
 
 
 # ==================================================================================================
-# Plumbing: configuration, validation, environments, checkpoints, signals, progress, evaluation.
-# The project's tests/test_script_family.py keeps it the same in every script of the family.
+# Plumbing: configuration, environments, checkpoints, signals, progress, evaluation. The same in every
+# script of the family (in the project this file comes from, tests/test_script_family.py keeps it so).
 # ==================================================================================================
-
-
-# ---------------------------------------------------------------- errors
 
 
 class UsageError(Exception):
@@ -515,19 +504,37 @@ class Diverged(Exception):
     """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
 
 
-# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
-# try again later); a finished run exits 0, so a grid runner knows which runs to resume
-EXIT_STOPPED = 75
-# the format of the checkpoints this script writes, and the only one it reads
-CHECKPOINT_VERSION = 1
+EXIT_STOPPED = 75  # a signal stopped the run, its checkpoint written (sysexits' EX_TEMPFAIL): resume it
+CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
+# settings of this invocation, never taken over from the run being resumed
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes")
 
 
-# ---------------------------------------------------------------- configuration
+def parse_args(argv: list[str] | None = None) -> Args:
+    """Flags over a --config file (its keys become flags before the user's, so that tyro checks them; its name is a
+    new run's exp name) over a resumed run's arguments over the defaults; --eval-only defaults to 10 episodes."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = tyro.cli(Args, args=argv)
+    defaults = Args()
+    if args.resume is not None:
+        saved = load_checkpoint(args.resume)[1]["args"]
+        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
+        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
+    if args.eval_only:
+        defaults = dataclasses.replace(defaults, eval_episodes=10)
+    if "--cuda" in argv and not torch.cuda.is_available():
+        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
+    preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
+    try:
+        return tyro.cli(Args, args=preset + argv, default=defaults)
+    except SystemExit as e:
+        if e.code and preset:
+            print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
+        raise
 
 
 def config_flags(path: str, new_run: bool) -> list[str]:
-    """The keys of a TOML file of Args fields as command-line flags: `key = value` is --key value, and a boolean
-    is --key or --no-key."""
+    """A TOML file of Args fields as flags: `key = value` is --key value, and a boolean is --key or --no-key."""
     try:
         with open(path, "rb") as f:
             values = tomllib.load(f)
@@ -542,36 +549,6 @@ def config_flags(path: str, new_run: bool) -> list[str]:
     return flags
 
 
-# settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes")
-
-
-def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
-    keys become flags before the user's own, so that tyro checks them; a new run with --config takes the file's
-    name as its default exp name; --eval-only defaults to 10 episodes."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = tyro.cli(Args, args=argv)
-    defaults = Args()
-    if args.resume is not None:
-        saved = load_checkpoint(args.resume)[1]["args"]
-        known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
-        defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    if args.eval_only:
-        defaults = dataclasses.replace(defaults, eval_episodes=10)
-    if "--cuda" in argv and not torch.cuda.is_available():
-        print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
-    preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
-    if not preset and defaults == Args():
-        return args
-    try:
-        return tyro.cli(Args, args=preset + argv, default=defaults)
-    except SystemExit as e:
-        if e.code:
-            print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
-        raise
-
-
 def validate_args(args: Args) -> None:
     """Reject settings that cannot train, before anything is built; the env id first."""
     if args.env_id not in MUJOCO_TASKS:
@@ -580,21 +557,17 @@ def validate_args(args: Args) -> None:
     require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
     require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     require(args, "checkpoint_every eval_episodes torch_threads env_threads", lambda v: v >= 0, "must not be negative")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise UsageError(
-            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
-        )
-    if args.total_timesteps < batch_size:
-        raise UsageError(
-            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
-        )
+    batch = args.num_envs * args.num_steps
+    if batch % args.num_minibatches:
+        raise UsageError(f"--num-minibatches {args.num_minibatches} does not divide num_envs * num_steps = {batch}")
+    if args.total_timesteps < batch:
+        raise UsageError(f"--total-timesteps {args.total_timesteps} is less than num_envs * num_steps = {batch}")
     if args.eval_only and args.resume is None:
         raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
     if args.eval_only and not args.eval_episodes:
         raise UsageError("--eval-only needs --eval-episodes N with N > 0")
     if args.track and importlib.util.find_spec("wandb") is None:
-        raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
+        raise UsageError("--track needs wandb: pip install wandb")
     validate_algorithm_args(args)
 
 
@@ -604,8 +577,6 @@ def require(args: Args, names: str, ok, what: str) -> None:
         if not ok(getattr(args, name)):
             raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
 
-
-# ---------------------------------------------------------------- environments
 
 # EnvPool's Gymnasium MuJoCo tasks, the versions of the paper's MuJoCo experiments
 MUJOCO_TASKS = tuple(
@@ -625,7 +596,6 @@ class RunningMeanStd:
         self.count = 1e-4
 
     def update(self, x: torch.Tensor) -> None:
-        """Add the rows of x."""
         n = x.shape[0]
         if n == 0:
             return
@@ -647,13 +617,12 @@ class EnvPoolVector:
     """An EnvPool vector env of a MuJoCo task (its Gymnasium API) as tensors on the device, its reset steps marked.
 
     EnvPool resets a finished env on that env's next step: the action is ignored and the step returns the first
-    observation of a new episode with reward 0. `resetting` marks the envs whose next step is such a reset step;
-    it is no transition, so it is neither counted in an episode nor in the reward statistics, and the rollout
-    leaves it out. Actions are clipped to the action box. As PureJaxRL's NormalizeVecObservation and
-    NormalizeVecReward (neither clipped): with norm_obs, each batch of observations EnvPool returns updates the
-    running mean and variance over all envs and is normalised by them; with norm_reward, the discounted return
-    G <- G * gamma * (1 - done) + r of every env that made a transition updates its running variance, by whose
-    std the rewards are divided. Episode returns and lengths are the raw ones.
+    observation of a new episode with reward 0. `resetting` marks the envs whose next step is such a reset step,
+    no transition: it counts in no episode or statistics, and the rollout leaves it out. Actions are clipped to
+    the action box. As PureJaxRL's NormalizeVecObservation and NormalizeVecReward (unclipped), over all envs:
+    norm_obs updates the running mean and variance with each batch of observations and normalises it by them;
+    norm_reward divides the rewards by the running std of the discounted return G <- G * gamma * (1 - done) + r
+    of every env that made a transition. Episode returns and lengths are raw.
     """
 
     def __init__(self, env, num_envs: int, args: Args, device: torch.device):
@@ -664,7 +633,6 @@ class EnvPoolVector:
         self.low, self.high = env.action_space.low, env.action_space.high
         self.obs_rms = RunningMeanStd((self.obs_dim,), device)
         self.return_rms = RunningMeanStd((), device)
-        self.obs = None
 
     def reset(self) -> torch.Tensor:
         obs, _ = self.env.reset()
@@ -683,15 +651,11 @@ class EnvPoolVector:
             x = (x - self.obs_rms.mean) / torch.sqrt(self.obs_rms.var + 1e-8)
         return x.float()
 
-    def step(
-        self, actions: np.ndarray, env_ids: np.ndarray
-    ) -> tuple[torch.Tensor, torch.Tensor, list[tuple[float, int]]]:
-        """Step the envs env_ids with their rows of actions, the others wait; returns every env's (scaled) reward
-        and end of episode (0 for an env that waited or reset) and the finished episodes' raw (return, length).
-        The observations are in .obs."""
-        obs, reward, terminated, truncated, info = self.env.step(
-            np.clip(actions[env_ids], self.low, self.high), env_ids
-        )
+    def step(self, actions: np.ndarray, env_ids: np.ndarray) -> tuple:
+        """Step the envs env_ids, the others wait; returns every env's (scaled) reward and end of episode (0 for an
+        env that waited or reset) and the finished episodes' raw (return, length). The observations are in .obs."""
+        actions = np.clip(actions[env_ids], self.low, self.high)
+        obs, reward, terminated, truncated, info = self.env.step(actions, env_ids)
         ids = torch.as_tensor(info["env_id"], dtype=torch.long, device=self.device)  # the order EnvPool answers in
         self.obs = self.obs.index_put((ids,), self.normalize(obs))
         valid = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device).index_fill_(0, ids, True)
@@ -725,30 +689,23 @@ def make_pool(env_id: str, num_envs: int, seed: int, num_threads: int):
         import envpool
     except ModuleNotFoundError:
         raise UsageError("these scripts need EnvPool: pip install envpool") from None
-    try:
-        return envpool.make(
-            env_id, env_type="gymnasium", num_envs=num_envs, seed=seed, num_threads=min(num_threads, num_envs)
-        )
-    except Exception as e:
-        raise UsageError(f"cannot make environment {env_id!r}: {type(e).__name__}: {e}") from None
+    threads = min(num_threads, num_envs)
+    return envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, seed=seed, num_threads=threads)
 
 
 def cores() -> int:
     """The cores this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return len(os.sched_getaffinity(0))  # EnvPool runs on Linux only
 
 
 def env_threads(args: Args) -> int:
-    """EnvPool's worker threads: --env-threads, or by default one per core. The rollout alternates between the
-    forward pass and the envs' step, so the two never run at once, and each can have every core (measured on 2
-    cores: the project's README, "Threads")."""
+    """--env-threads, or one per core: the rollout alternates between the envs' step and the forward pass."""
     return args.env_threads or cores()
 
 
 def make_envs(args: Args, device: torch.device, seed: int) -> EnvPoolVector:
     """The training envs: num_envs envs of the task, env i seeded with seed + i."""
-    env = make_pool(args.env_id, args.num_envs, seed, env_threads(args))
-    return EnvPoolVector(env, args.num_envs, args, device)
+    return EnvPoolVector(make_pool(args.env_id, args.num_envs, seed, env_threads(args)), args.num_envs, args, device)
 
 
 def task_spaces(env_id: str):
@@ -759,27 +716,15 @@ def task_spaces(env_id: str):
     return spec.observation_space, spec.action_space
 
 
-# ---------------------------------------------------------------- checkpoints
-
-
 def env_statistics(envs: EnvPoolVector, args: Args) -> dict:
     """The running normalisation statistics (over all envs), on the CPU."""
     normalised = {"obs_rms": args.norm_obs, "return_rms": args.norm_reward}
     return {name: getattr(envs, name).state() for name, on in normalised.items() if on}
 
 
-def save_checkpoint(
-    path: Path,
-    agent: Agent,
-    optimizer: torch.optim.Optimizer | None,
-    env_stats: dict,
-    args: Args,
-    global_step: int,
-    iteration: int = 0,
-) -> None:
-    """Write atomically: a run killed while saving keeps its previous checkpoint. Diverged if a parameter is not
-    finite, so that every checkpoint holds finite ones. env_stats: the normalisation statistics over all envs
-    (env_statistics). With optimizer=None, a model.pt: the policy alone."""
+def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: Args, step: int, iteration: int = 0):
+    """Write atomically: a run killed while saving keeps its previous checkpoint; Diverged if a parameter is not
+    finite, so that every checkpoint holds finite ones. With optimizer=None, a model.pt: the policy alone."""
     if not all(torch.isfinite(p).all() for p in agent.parameters()):
         raise Diverged(f"non-finite parameters at iteration {iteration}")
     state = {
@@ -788,36 +733,20 @@ def save_checkpoint(
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
         "env_statistics": env_stats,
-        "global_step": global_step,
+        "global_step": step,
     }
     if optimizer is not None:
         state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
-        state["rng"] = {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": torch.get_rng_state(),
-            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
-            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
-        }
+        state["rng"] = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+        # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+        state["rng"]["cuda"] = torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
 
 
-def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; a UsageError with torch's own lines (the parameter and both shapes) if it
-    does not fit this script's."""
-    try:
-        agent.load_state_dict(state["agent"])
-    except RuntimeError as e:
-        details = "; ".join(line.strip().rstrip(".") for line in str(e).splitlines()[1:] if line.strip())
-        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
-
-
-def restore_checkpoint(
-    state: dict, path: str, agent: Agent, optimizer: torch.optim.Optimizer | None, envs: EnvPoolVector
-) -> None:
-    """Load what save_checkpoint wrote to path (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
+def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: EnvPoolVector, path: str) -> None:
+    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
     load_network(agent, state, path)
     for name, stats in state["env_statistics"].items():
         getattr(envs, name).load_state(stats)
@@ -827,27 +756,25 @@ def restore_checkpoint(
         np.random.set_state(state["rng"]["numpy"])
         torch.set_rng_state(state["rng"]["torch"])
         if torch.cuda.is_initialized():  # the run uses a GPU
-            restore_cuda_rng(state["rng"])
+            if state["rng"]["cuda"] is not None:
+                torch.cuda.set_rng_state(state["rng"]["cuda"])
+            else:  # saved on the CPU: a seed drawn from its CPU state (the run's seed would replay its first numbers)
+                cpu = torch.Generator().set_state(state["rng"]["torch"])
+                torch.cuda.manual_seed(int(torch.randint(2**63 - 1, (), generator=cpu)))
 
 
-def restore_cuda_rng(rng: dict) -> None:
-    """Set the generator of the run's GPU from a checkpoint's RNG states: to its CUDA state, or for a checkpoint
-    saved on the CPU to a seed drawn from its CPU state (the run's seed would replay its first iteration's)."""
-    if rng["cuda"] is not None:
-        torch.cuda.set_rng_state(rng["cuda"])
-    else:
-        torch.cuda.manual_seed(seed_from_state(rng["torch"]))
-
-
-def seed_from_state(cpu_state: torch.Tensor) -> int:
-    """A seed drawn from a copy of a CPU generator in cpu_state: different for every state, and the run's own
-    CPU generator is left as it is."""
-    return int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(cpu_state)))
+def load_network(agent: Agent, state: dict, path: str) -> None:
+    """The saved network into agent; one that does not fit (edited code, another task) is a UsageError with torch's
+    lines, which name each parameter and its shapes."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except RuntimeError as e:
+        details = "; ".join(line.strip().rstrip(".") for line in str(e).splitlines()[1:] if line.strip())
+        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
-    """Find and read a checkpoint (or a model.pt) given the file or its run folder: one of this algorithm, in the
-    format this script writes."""
+    """Find and read a checkpoint (or a model.pt) given the file or its run folder."""
     p = Path(path)
     if p.is_dir():
         p = next((p / name for name in ("checkpoint.pt", "model.pt") if (p / name).exists()), p / "checkpoint.pt")
@@ -857,113 +784,14 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         state = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as e:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
-    if not isinstance(state, dict):
-        raise UsageError(f"--resume {path}: not a readable checkpoint ({type(state).__name__})")
-    if state.get("version") != CHECKPOINT_VERSION:
+    version = state.get("version") if isinstance(state, dict) else None
+    if version != CHECKPOINT_VERSION:
         raise UsageError(
-            f"--resume {path}: a checkpoint of format version {state.get('version')}; "
-            f"this script reads version {CHECKPOINT_VERSION}"
+            f"--resume {path}: a checkpoint of format version {version}; this script reads version {CHECKPOINT_VERSION}"
         )
     if state["algorithm"] != ALGORITHM:
         raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state
-
-
-# ---------------------------------------------------------------- runs
-
-
-def select_device(args: Args) -> torch.device:
-    """CUDA if asked for and available. --no-cuda hides the GPUs from this process and EnvPool's threads, before
-    anything asks for them: torch would otherwise initialise CUDA all the same (its optimisers look for a CUDA
-    graph capture at every step) in a run that does not use it."""
-    if not args.cuda:
-        os.environ["CUDA_VISIBLE_DEVICES"] = ""
-        return torch.device("cpu")
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
-def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; a character of the env id
-    that file systems or scp mishandle ("/", ":") is "_", so that every run folder sits in runs/ itself."""
-    env_id, stamp = re.sub(r"[^\w.-]", "_", args.env_id), int(time.time())
-    while Path("runs", f"{env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
-        stamp += 1
-    return f"{env_id}__{args.exp_name}__{args.seed}__{stamp}"
-
-
-class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the end of the iteration; a second signal a second or more later
-    stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
-
-    def __init__(self, checkpoint_path: Path):
-        self.requested_at, self.checkpoint_path = None, checkpoint_path
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handle)
-
-    @property
-    def requested(self) -> bool:
-        return self.requested_at is not None
-
-    def _handle(self, signum, frame):
-        if self.requested_at is None:
-            self.requested_at = time.monotonic()
-            name = signal.Signals(signum).name
-            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
-        elif time.monotonic() - self.requested_at > 1.0:
-            path = self.checkpoint_path
-            kept = "no checkpoint had been written yet: there is nothing to resume"
-            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
-
-
-class Progress:
-    """tqdm's bar, with its rate and ETA, on a terminal (--progress); a plain line at each logged iteration
-    otherwise, whose SPS counts from the end of this invocation's first iteration (which includes torch.compile's
-    compilation)."""
-
-    def __init__(self, args: Args, num_iterations: int, global_step: int):
-        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
-        self.returns = collections.deque(maxlen=20)
-        self.start = None  # (time, global_step) at the end of the first iteration
-        self.bar = tqdm(
-            total=self.total_steps,
-            initial=global_step,
-            unit="step",
-            dynamic_ncols=True,
-            file=sys.stdout,
-            disable=not args.progress,
-        )
-
-    def print(self, message: str) -> None:
-        if self.bar.disable:
-            print(message, flush=True)
-        else:
-            self.bar.write(message)
-
-    def episode(self, episodic_return: float) -> None:
-        self.returns.append(episodic_return)
-
-    def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
-        """The end of an iteration, shown if show; returns the SPS so far if shown (None at the first one)."""
-        if self.start is None:
-            self.start = (time.time(), global_step)
-        if not show:
-            return None
-        steps = global_step - self.start[1]
-        sps = int(steps / (time.time() - self.start[0])) if steps else None
-        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
-        self.bar.update(global_step - self.bar.n)
-        self.bar.set_postfix_str(f"mean_return={mean_return}")
-        if self.bar.disable:
-            left = (self.total_steps - global_step) // max(sps or 0, 1)
-            eta = str(datetime.timedelta(seconds=left)) if sps else "n/a"
-            self.print(
-                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
-                f"mean_return(last 20)={mean_return}, ETA={eta}"
-            )
-        return sps
-
-    def close(self) -> None:
-        self.bar.close()
 
 
 def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
@@ -991,260 +819,16 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
 
 
-def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
-    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration. A
-    resumed run continues the line from its last learning rate: a larger --total-timesteps stretches the rest."""
-    start_iteration, start_lr = 1, args.learning_rate
-    if checkpoint is not None and checkpoint["iteration"] > 0:
-        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
-    return lambda iteration: start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
-
-
 def explained_variance(batch: Batch) -> float:
     """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
     var_returns = float(batch.returns.var(unbiased=False))
     return math.nan if var_returns == 0 else 1 - float((batch.returns - batch.values).var(unbiased=False)) / var_returns
 
 
-# ---------------------------------------------------------------- evaluation
-
-
-class Policy:
-    """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
-    batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
-    frozen, no dropout; deterministic=True takes the Gaussian mean, False samples around it; clipped actions."""
-
-    def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
-        self.agent, self.device = agent.eval(), device
-        rms = env_stats["obs_rms"] if args.norm_obs else None
-        self.obs_mean = None if rms is None else rms["mean"].numpy()
-        self.obs_std = None if rms is None else np.sqrt(rms["var"].numpy() + 1e-8)
-        self.action_space = task_spaces(args.env_id)[1]
-
-    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        obs = np.asarray(obs)
-        batch = obs.reshape(-1, obs.shape[-1])
-        if self.obs_mean is not None:  # what EnvPoolVector's normalisation computes
-            batch = (batch - self.obs_mean) / self.obs_std
-        with torch.inference_mode():
-            x = torch.as_tensor(batch, dtype=torch.float32, device=self.device)
-            action = self.agent.actor_mean(x) if deterministic else self.agent.act(x)[0]
-        action = np.clip(action.cpu().numpy(), self.action_space.low, self.action_space.high)
-        return action.reshape(obs.shape[:-1] + action.shape[-1:])
-
-
-def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another algorithm is
-    refused with the error of the command line, as a UsageError)."""
-    _, state = load_checkpoint(path)
-    known = {f.name for f in dataclasses.fields(Args)}
-    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
-    obs_space, action_space = task_spaces(args.env_id)
-    agent = Agent(obs_space.shape[0], action_space.shape[0], args).to(device)
-    load_network(agent, state, path)
-    return Policy(agent, args, state["env_statistics"], torch.device(device))
-
-
-def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> list[float]:
-    """Returns of eval_episodes deterministic episodes of policy: the first episode of each of eval_episodes
-    envs, stepped together, on raw observations (the policy normalises them); logged to run_dir at global_step
-    and summed up in a line."""
-    env = make_pool(args.env_id, args.eval_episodes, args.seed + 10_000, args.env_threads or 1)
-    returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, dtype=bool)
-    obs, _ = env.reset()
-    while running.any():
-        obs, reward, terminated, truncated, _ = env.step(policy(obs))
-        returns += np.where(running, reward, 0.0)
-        running &= ~(terminated | truncated)
-    env.close()
-    returns = returns.tolist()
-    # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
-    with SummaryWriter(str(run_dir)) as writer:
-        for episodic_return in returns:
-            writer.add_scalar("eval/episodic_return", episodic_return, global_step)
-    print(
-        f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
-        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
-    )
-    return returns
-
-
-# ---------------------------------------------------------------- the run
-
-
-class Run:
-    """A training run's bookkeeping, so that main holds only the algorithm's loop and what it logs: its folder, the
-    checkpoint it resumes, the seeds and device, its logs and checkpoints, signals, progress and its end."""
-
-    def __init__(self, args: Args):
-        validate_args(args)
-        self.args, self.checkpoint = args, None
-        if args.resume is not None:
-            checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
-            if not args.eval_only and "optimizer" not in self.checkpoint:
-                raise UsageError(
-                    f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
-                )
-            self.dir = checkpoint_path.parent
-        else:
-            self.dir = Path("runs", new_run_name(args))
-        self.checkpoint_path = self.dir / "checkpoint.pt"
-        self.batch_size = args.num_envs * args.num_steps
-        self.num_iterations = args.total_timesteps // self.batch_size
-        # at the end of the last iteration done (a model.pt has no iteration: it only evaluates)
-        self.global_step = self.checkpoint["global_step"] if self.checkpoint else 0
-        self.iteration = self.checkpoint.get("iteration", 0) if self.checkpoint else 0
-        random.seed(args.seed)
-        np.random.seed(args.seed)
-        torch.manual_seed(args.seed)
-        torch.backends.cudnn.deterministic = args.torch_deterministic
-        torch.set_num_threads(args.torch_threads or cores())
-        self.device = select_device(args)
-
-    def resume(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: "EnvPoolVector") -> bool:
-        """Take over what the run trains, restored from --resume's checkpoint; False if there is nothing to
-        train: --eval-only has evaluated the saved policy, or the run had already finished."""
-        self.agent, self.optimizer, self.envs = agent, optimizer, envs
-        if self.checkpoint is None:
-            return True
-        args, checkpoint = self.args, self.checkpoint
-        restore_checkpoint(checkpoint, args.resume, agent, None if args.eval_only else optimizer, envs)
-        if args.eval_only:
-            envs.close()
-            evaluate(Policy(agent, args, checkpoint["env_statistics"], self.device), args, self.dir, self.global_step)
-            return False
-        if self.iteration >= self.num_iterations:
-            envs.close()
-            print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
-            return False
-        return True
-
-    def start(self, compiled: bool) -> None:
-        """The summary line, the learning-rate schedule, wandb, the TensorBoard writer, signals, progress, and a
-        new run's first checkpoint (at iteration 0)."""
-        args = self.args
-        print_summary(args, self.dir, self.device, compiled, self.checkpoint)
-        self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
-        if args.track:
-            import wandb
-
-            wandb.init(
-                project=args.wandb_project_name,
-                entity=args.wandb_entity,
-                sync_tensorboard=True,
-                config=dataclasses.asdict(args),
-                name=self.dir.name,
-                id=self.dir.name,
-                resume="allow",
-                save_code=True,
-            )
-        # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
-        self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
-        if self.checkpoint is None:
-            self.writer.add_text(
-                "hyperparameters",
-                "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-            )
-        self.stop = StopRequest(self.checkpoint_path)
-        self.progress = Progress(args, self.num_iterations, self.global_step)
-        if self.checkpoint is None and args.checkpoint_every:
-            self.save_checkpoint()
-
-    def on_episode(self, step: int, episodic_return: float, length: int) -> None:
-        """An episode that ended at the rollout's step `step` of the iteration under way."""
-        episode_step = self.global_step + min(step + 1, self.args.num_steps) * self.args.num_envs
-        if self.args.print_episodes:
-            self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
-        self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
-        self.writer.add_scalar("charts/episodic_length", length, episode_step)
-        self.progress.episode(episodic_return)
-
-    def log_now(self, iteration: int) -> bool:
-        """Whether the iteration just done logs: every log_every steps, at the end and when a signal stops the run
-        (not every iteration: for short rollouts, A3C's 5 steps, logs would cost more than the iteration itself).
-        Shows the progress then."""
-        self.iteration, last = iteration, iteration == self.num_iterations
-        self.stopping = self.stop.requested and not last
-        log_now = self.stopping or last or crossed_multiple(self.args.log_every, self.global_step, self.batch_size)
-        self.sps = self.progress.iteration(iteration, self.global_step, show=log_now)
-        return log_now
-
-    def log(self, batch: Batch, timings: dict) -> None:
-        """What a logged iteration writes besides the update's statistics: the learning rate, the critic's explained
-        variance, the advantages' histograms, the seconds of each phase (timings) and the SPS."""
-        step = self.global_step
-        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
-        self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
-        for name, values in advantage_histograms(batch).items():
-            self.writer.add_histogram(f"histograms/{name}", values, step)
-        for name, seconds in timings.items():
-            self.writer.add_scalar(f"time/{name}", seconds, step)
-        if self.sps is not None:
-            self.writer.add_scalar("charts/SPS", self.sps, step)
-
-    def end_iteration(self) -> bool:
-        """Checkpoints every checkpoint_every steps and at the end; True if a signal asked the run to stop (its
-        checkpoint is then saved)."""
-        args, last = self.args, self.iteration == self.num_iterations
-        if self.stopping or (
-            args.checkpoint_every
-            and (last or crossed_multiple(args.checkpoint_every, self.global_step, self.batch_size))
-        ):
-            self.save_checkpoint()
-        if self.stopping:
-            self.progress.close()  # tqdm draws the bar once more when it closes: before the message, not after
-            print(
-                f"stopped at global_step={self.global_step}; checkpoint saved to {self.checkpoint_path}; "
-                f"continue with --resume {self.dir}"
-            )
-        return self.stopping
-
-    def save_checkpoint(self) -> None:
-        env_stats = env_statistics(self.envs, self.args)
-        args, step, iteration = self.args, self.global_step, self.iteration
-        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, args, step, iteration)
-
-    @contextlib.contextmanager
-    def guard(self):
-        """Around the training loop: a Diverged names the last checkpoint, whose parameters are finite; the
-        progress, the writer and the envs are closed however the loop ends."""
-        try:
-            yield
-            self.env_stats = env_statistics(self.envs, self.args)
-        except Diverged as e:
-            path = self.checkpoint_path
-            kept = (
-                f"the last checkpoint, {path}, holds finite parameters"
-                if path.exists()
-                else "no checkpoint was written"
-            )
-            raise Diverged(f"{e}; {kept}") from None
-        finally:
-            self.progress.close()
-            self.writer.close()
-            self.envs.close()
-
-    def finish(self) -> None:
-        """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
-        that says where everything went."""
-        args, step = self.args, self.global_step
-        if args.save_model:
-            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
-            print(f"model saved to {self.dir / 'model.pt'}")
-        if args.eval_episodes:
-            evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
-        # the last line: its steps, its mean return, and what it left where
-        returns = self.progress.returns
-        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
-        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
-        print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
-
-
 def compile_gradient(args: Args):
-    """loss_and_gradient, compiled with torch.compile unless --no-compile: the loss, the backward pass and the
-    clipping in one graph (the optimiser's step stays out: torch.optim breaks a graph). Where the first call fails
-    (torch.compile needs a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and
-    loss_and_gradient uncompiled from then on."""
+    """loss_and_gradient in one graph, unless --no-compile (the optimiser's step stays out: it breaks a graph). If the
+    first call fails (torch.compile needs a C++ compiler; on CUDA, a C compiler and Python's headers), a warning,
+    and loss_and_gradient uncompiled from then on."""
     if not args.compile:
         return loss_and_gradient
     import torch._inductor.config
@@ -1280,12 +864,246 @@ def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], ite
         raise Diverged(f"non-finite {'loss' if not finite[0, first] else 'gradient norm'} at iteration {iteration}")
 
 
+class Policy:
+    """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
+    batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
+    frozen, no dropout; deterministic=True takes the Gaussian mean, False samples around it; clipped actions."""
+
+    def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
+        self.agent, self.device = agent.eval(), device
+        self.obs_rms = env_stats["obs_rms"] if args.norm_obs else None
+        self.action_space = task_spaces(args.env_id)[1]
+
+    def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        obs = np.asarray(obs)
+        batch = obs.reshape(-1, obs.shape[-1])
+        if self.obs_rms is not None:  # what EnvPoolVector's normalisation computes
+            batch = (batch - self.obs_rms["mean"].numpy()) / np.sqrt(self.obs_rms["var"].numpy() + 1e-8)
+        with torch.inference_mode():
+            x = torch.as_tensor(batch, dtype=torch.float32, device=self.device)
+            action = self.agent.actor_mean(x) if deterministic else self.agent.act(x)[0]
+        action = np.clip(action.cpu().numpy(), self.action_space.low, self.action_space.high)
+        return action.reshape(obs.shape[:-1] + action.shape[-1:])
+
+
+def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (refused as on the command line)."""
+    _, state = load_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(Args)}
+    args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
+    obs_space, action_space = task_spaces(args.env_id)
+    agent = Agent(obs_space.shape[0], action_space.shape[0], args).to(device)
+    load_network(agent, state, path)
+    return Policy(agent, args, state["env_statistics"], torch.device(device))
+
+
+def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> list[float]:
+    """Returns of eval_episodes deterministic episodes of policy, the first of each of eval_episodes envs stepped
+    together, on raw observations (the policy normalises them), logged to run_dir at global_step and summed up."""
+    env = make_pool(args.env_id, args.eval_episodes, args.seed + 10_000, args.env_threads or 1)
+    returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, dtype=bool)
+    obs, _ = env.reset()
+    while running.any():
+        obs, reward, terminated, truncated, _ = env.step(policy(obs))
+        returns += np.where(running, reward, 0.0)
+        running &= ~(terminated | truncated)
+    env.close()
+    returns = returns.tolist()
+    # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
+    with SummaryWriter(str(run_dir)) as writer:
+        for episodic_return in returns:
+            writer.add_scalar("eval/episodic_return", episodic_return, global_step)
+    print(
+        f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
+        f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
+    )
+    return returns
+
+
+class Run:
+    """A run's bookkeeping, so that main holds only the algorithm's loop and what it logs."""
+
+    def __init__(self, args: Args):
+        validate_args(args)
+        self.args, self.checkpoint = args, None
+        if args.resume is not None:
+            checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
+            if not args.eval_only and "optimizer" not in self.checkpoint:
+                raise UsageError(f"--resume {args.resume}: a model.pt, not a checkpoint; evaluate it with --eval-only")
+            self.dir = checkpoint_path.parent
+        else:  # runs/{env_id}__{exp_name}__{seed}__{time}, never an existing run folder
+            name, stamp = f"{args.env_id}__{args.exp_name}__{args.seed}", int(time.time())
+            while Path("runs", f"{name}__{stamp}").exists():
+                stamp += 1
+            self.dir = Path("runs", f"{name}__{stamp}")
+        self.checkpoint_path = self.dir / "checkpoint.pt"
+        self.batch_size = args.num_envs * args.num_steps
+        self.num_iterations = args.total_timesteps // self.batch_size
+        saved = self.checkpoint or {"global_step": 0}  # at the end of the last iteration done (a model.pt has none)
+        self.global_step, self.iteration = saved["global_step"], saved.get("iteration", 0)
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        torch.backends.cudnn.deterministic = args.torch_deterministic
+        torch.set_num_threads(args.torch_threads or cores())
+        if not args.cuda:  # hidden from EnvPool's threads too; torch's optimisers would initialise CUDA all the same
+            os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+
+    def start(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: EnvPoolVector, compiled: bool) -> bool:
+        """Restore --resume's checkpoint, then start the logs, signals, progress and a new run's first checkpoint;
+        False if there is nothing to train: --eval-only has evaluated, or the run had already finished."""
+        self.agent, self.optimizer, self.envs, args, checkpoint = agent, optimizer, envs, self.args, self.checkpoint
+        if checkpoint is not None:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
+            if args.eval_only or self.iteration >= self.num_iterations:
+                envs.close()
+                if args.eval_only:
+                    policy = Policy(agent, args, checkpoint["env_statistics"], self.device)
+                    evaluate(policy, args, self.dir, self.global_step)
+                else:
+                    print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
+                return False
+        print_summary(args, self.dir, self.device, compiled, checkpoint)
+        # the learning rate under --anneal-lr: linear, reaching 0 just after the last iteration; a resumed run continues
+        # the line from its last learning rate (a larger --total-timesteps stretches the rest)
+        first, lr, n = 1, args.learning_rate, self.num_iterations
+        if checkpoint is not None and self.iteration > 0:
+            first, lr = self.iteration, optimizer.param_groups[0]["lr"]
+        self.lr_at = lambda iteration: lr * (n + 1 - iteration) / (n + 1 - first)
+        if args.track:
+            import wandb
+
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=dataclasses.asdict(args),
+                name=self.dir.name,
+                id=self.dir.name,
+                resume="allow",
+                save_code=True,
+            )
+        # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
+        self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if checkpoint else None)
+        self.stop_requested_at = None  # the time of the first SIGINT or SIGTERM
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self.on_signal)
+        self.returns = collections.deque(maxlen=20)  # of the last episodes, for the progress
+        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration
+        total = self.num_iterations * self.batch_size
+        self.bar = tqdm(total=total, initial=self.global_step, unit="step", file=sys.stdout, disable=not args.progress)
+        self.print = self.bar.write if args.progress else lambda message: print(message, flush=True)
+        if checkpoint is None:
+            table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+            if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
+                self.save_checkpoint()
+        return True
+
+    def on_signal(self, signum, frame):
+        """SIGINT or SIGTERM: stop at the end of the iteration; a second signal a second or more later stops at once
+        (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
+        if self.stop_requested_at is None:
+            self.stop_requested_at = time.monotonic()
+            name = signal.Signals(signum).name
+            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
+        elif time.monotonic() - self.stop_requested_at > 1.0:
+            path = self.checkpoint_path
+            kept = "no checkpoint had been written yet: there is nothing to resume"
+            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
+
+    def on_episode(self, step: int, episodic_return: float, length: int) -> None:
+        """An episode that ended at the rollout's step `step` of the iteration under way."""
+        episode_step = self.global_step + min(step + 1, self.args.num_steps) * self.args.num_envs
+        if self.args.print_episodes:
+            self.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+        self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
+        self.writer.add_scalar("charts/episodic_length", length, episode_step)
+        self.returns.append(episodic_return)
+
+    def log_now(self, iteration: int) -> bool:
+        """Whether the iteration just done logs and shows the progress: every log_every steps (logs would cost more
+        than A3C's 5-step iterations themselves), at the end and when a signal stops the run. The SPS counts from
+        the end of this invocation's first iteration, which includes torch.compile's compilation."""
+        self.iteration, last, step = iteration, iteration == self.num_iterations, self.global_step
+        self.stopping = self.stop_requested_at is not None and not last
+        self.sps_start = self.sps_start or (time.time(), step)
+        if not (self.stopping or last or crossed_multiple(self.args.log_every, step, self.batch_size)):
+            return False
+        elapsed, steps = time.time() - self.sps_start[0], step - self.sps_start[1]
+        self.sps = int(steps / elapsed) if steps else None
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        self.bar.update(step - self.bar.n)
+        self.bar.set_postfix_str(f"mean_return={mean_return}")
+        if self.bar.disable:
+            eta = datetime.timedelta(seconds=(self.bar.total - step) // self.sps) if self.sps else "n/a"
+            self.print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={step}, SPS={self.sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}"
+            )
+        return True
+
+    def log(self, batch: Batch, timings: dict) -> None:
+        """The learning rate, the critic's explained variance, the advantages' histograms, timings and the SPS."""
+        step = self.global_step
+        self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
+        self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+        for name, values in advantage_histograms(batch).items():
+            self.writer.add_histogram(f"histograms/{name}", values, step)
+        for name, seconds in timings.items():
+            self.writer.add_scalar(f"time/{name}", seconds, step)
+        if self.sps is not None:
+            self.writer.add_scalar("charts/SPS", self.sps, step)
+
+    def end_iteration(self) -> bool:
+        """Checkpoints every checkpoint_every steps and at the end; True if a signal stopped the run (checkpointed)."""
+        every, last = self.args.checkpoint_every, self.iteration == self.num_iterations
+        if self.stopping or (every and (last or crossed_multiple(every, self.global_step, self.batch_size))):
+            self.save_checkpoint()
+        if self.stopping:
+            self.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            print(f"stopped at global_step={self.global_step}, checkpoint saved; continue with --resume {self.dir}")
+        return self.stopping
+
+    def save_checkpoint(self) -> None:
+        stats, args = env_statistics(self.envs, self.args), self.args
+        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, stats, args, self.global_step, self.iteration)
+
+    @contextlib.contextmanager
+    def guard(self):
+        """Around the training loop: a Diverged names the last checkpoint; everything is closed however it ends."""
+        try:
+            yield
+            self.env_stats = env_statistics(self.envs, self.args)
+        except Diverged as e:
+            kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
+            raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
+        finally:
+            self.bar.close()
+            self.writer.close()
+            self.envs.close()
+
+    def finish(self) -> None:
+        """model.pt with --save-model, an evaluation with --eval-episodes, and a line that says where all went."""
+        args, step = self.args, self.global_step
+        if args.save_model:
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
+            print(f"model saved to {self.dir / 'model.pt'}")
+        if args.eval_episodes:
+            evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
+        # the last line: its steps, its mean return, and what it left where
+        mean = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
+        print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
+
+
 if __name__ == "__main__":
     try:
         sys.exit(main(parse_args()))
     except (UsageError, Diverged) as e:  # bad input: exit code 2; a non-finite loss or parameter: 3
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(2 if isinstance(e, UsageError) else 3)
-    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+    except KeyboardInterrupt as e:  # a second signal (Run.on_signal says what is kept), or one during start-up
         print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

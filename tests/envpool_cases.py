@@ -7,6 +7,7 @@ import inspect
 import json
 import math
 import os
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -64,7 +65,7 @@ def test_defaults_are_table_6_and_the_authors_brax_scripts(algo):
     assert a.norm_obs and a.norm_reward
     if algo in ("ppo", "dpo"):
         assert a.clip_coef == 0.2 and a.norm_adv
-        # README, "Differences from the authors' code", dpo_envpool.py's "value clipping": tune_dpo_mujoco.py's
+        # docs/differences.md, dpo_envpool.py's "value clipping": tune_dpo_mujoco.py's
         # CLIP_VLOSS False, where dpo_mujoco_jax.py defaults to True
         assert a.clip_vloss == (algo == "ppo")
     # their VSOP and A3C weigh mean((V - R)^2) by 0.5: 1.0 on these scripts' 0.5 * mean((V - R)^2)
@@ -87,7 +88,7 @@ def test_each_script_s_config_holds_its_defaults(algo):
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_torch_and_envpool_each_get_every_core_by_default(algo):
-    """README "Threads": the rollout alternates between the two, so each takes every core (measured faster on
+    """docs/envpool.md, "Threads": the rollout alternates between the two, so each takes every core (measured faster on
     2 cores than one each); a negative count is refused."""
     script = scripts[algo]
     a = script.Args()
@@ -99,7 +100,7 @@ def test_torch_and_envpool_each_get_every_core_by_default(algo):
 
 
 def test_ppo_s_advantage_normalisation_divides_by_the_unbiased_std():
-    """README, "Differences from the authors' code", "advantage normalisation" (tests/test_discrete.py for the other
+    """docs/differences.md, "advantage normalisation" (tests/test_discrete.py for the other
     families; dpo_envpool.py's loss is dpo_continuous.py's, below)."""
     ppo = scripts["ppo"]
     ratios, adv = torch.tensor([1.1, 0.9, 1.0, 1.0], dtype=torch.float64), torch.tensor([1.0, 2.0, 3.0, 6.0]).double()
@@ -123,7 +124,7 @@ def test_dpo_loss_is_dpo_continuous_s():
     ],
 )
 def test_an_id_that_is_no_mujoco_task_is_refused(algo, env_id, message):
-    """README, "Differences from the authors' code", `*_envpool.py`, physics: EnvPool's Gymnasium MuJoCo tasks."""
+    """docs/differences.md, `*_envpool.py`, physics: EnvPool's Gymnasium MuJoCo tasks."""
     with pytest.raises(scripts[algo].UsageError, match=message):
         scripts[algo].validate_args(make_args(scripts[algo], env_id=env_id))
 
@@ -198,7 +199,7 @@ def rollout_on(fake: FakeMujoco, script=vsop, num_steps: int = 4, rollouts: int 
 
 
 def test_no_reset_step_enters_the_batch_and_episodes_are_raw():
-    """README, "Differences from the authors' code", `*_envpool.py`: the rows "reset steps", "episodes logged" and
+    """docs/differences.md, `*_envpool.py`: the rows "reset steps", "episodes logged" and
     "action clipping"."""
     fake = FakeMujoco([2, 3, 5])
     (batch,), episodes, timings = rollout_on(fake, norm_obs=False, norm_reward=True)
@@ -221,7 +222,7 @@ def test_no_reset_step_enters_the_batch_and_episodes_are_raw():
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_every_env_step_but_the_reset_steps_is_in_a_batch(algo):
-    """README, "Differences from the authors' code", `*_envpool.py`, "reset steps": no env steps past its
+    """docs/differences.md, `*_envpool.py`, "reset steps": no env steps past its
     num_steps, so the steps counted (num_envs x num_steps a rollout) are every env step that is a transition, and
     each env's transitions run on from one rollout to the next with no step left out."""
     lengths, T, rollouts = [2, 3, 7, 20], 5, 4
@@ -442,13 +443,20 @@ def test_a_checkpoint_of_another_format_version_is_refused_and_a_renamed_copy_re
 # ---------------------------------------------------------------- the CUDA path (fixtures: tests/cuda_fakes.py)
 
 
-def test_restore_cuda_rng(running_on_one_gpu):
+def test_restore_checkpoint_restores_the_gpu_s_generator(running_on_one_gpu):
     """A CUDA state is restored; a CPU checkpoint's None seeds the GPU from the CPU state."""
-    vsop.restore_cuda_rng({"cuda": cuda_fakes.cuda_state(5), "torch": torch.get_rng_state()})
-    vsop.restore_cuda_rng({"cuda": None, "torch": torch.get_rng_state()})
+    args = make_args()
+    agent = vsop.Agent(3, 2, args)
+    optimizer = vsop.make_optimizer(agent, args)
+    envs = vsop.EnvPoolVector(FakeMujoco([2]), 1, args, torch.device("cpu"))
+    state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "env_statistics": {}}
+    rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    for cuda in (cuda_fakes.cuda_state(5), None):
+        vsop.restore_checkpoint({**state, "rng": {**rng, "cuda": cuda}}, agent, optimizer, envs, "checkpoint.pt")
+    seed = int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(rng["torch"])))
     assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
         ("set_rng_state", 5),
-        ("manual_seed", vsop.seed_from_state(torch.get_rng_state())),
+        ("manual_seed", seed),
     ]
 
 
