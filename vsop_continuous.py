@@ -592,9 +592,7 @@ class Diverged(Exception):
     """A loss, gradient norm or parameter became non-finite: reported with exit code 3."""
 
 
-# the exit code of a run that a signal stopped early, after writing its checkpoint (sysexits' EX_TEMPFAIL:
-# try again later); a finished run exits 0, so a grid runner knows which runs to resume
-EXIT_STOPPED = 75
+EXIT_STOPPED = 75  # a run that a signal stopped, its checkpoint written (sysexits' EX_TEMPFAIL: try again later)
 CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
 # settings of this invocation, never taken over from the run being resumed
 PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes", "capture_video")
@@ -602,8 +600,8 @@ PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
-    keys become flags before the user's own, so that tyro checks them; a new run with --config takes the file's
-    name as its default exp name; --eval-only defaults to 10 episodes."""
+    keys become flags before the user's own, so that tyro checks them; a new run takes its name as exp name;
+    --eval-only defaults to 10 episodes."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
@@ -627,8 +625,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 
 def config_flags(path: str, new_run: bool) -> list[str]:
-    """The keys of a TOML file of Args fields as command-line flags: `key = value` is --key value, and a boolean
-    is --key or --no-key."""
+    """A TOML file of Args fields as flags: `key = value` is --key value, and a boolean is --key or --no-key."""
     try:
         with open(path, "rb") as f:
             values = tomllib.load(f)
@@ -678,14 +675,12 @@ def require(args: Args, names: str, ok, what: str) -> None:
 
 
 def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
-    """A thunk building one env, with its own normalisation statistics. Episode statistics sit beneath the
-    normalisation: logged returns are raw. Evaluation envs record every episode (training: env 0, at gymnasium's
-    capped-cubic schedule) and do not scale rewards."""
+    """A thunk building one env, with its own normalisation statistics; logged returns are raw. Evaluation envs
+    record every episode (training: env 0, at gymnasium's capped-cubic schedule) and do not scale rewards."""
 
     def thunk():
         if multiprocessing.parent_process() is not None:
-            # an AsyncVectorEnv worker: leave Ctrl-C and SIGTERM to the main process, which stops the run
-            # at the end of the iteration and then closes the workers
+            # an AsyncVectorEnv worker: Ctrl-C and SIGTERM are the main process's, which stops the run and the workers
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, signal.SIG_IGN)
             quiet_library_notices()
@@ -709,9 +704,7 @@ def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, ev
     return thunk
 
 
-def make_envs(
-    args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False
-) -> gym.vector.VectorEnv:
+def make_envs(args: Args, num_envs: int, video_dir: str | None = None, evaluation: bool = False):
     """A vector env that resets a finished env within the same step, so no reset step enters a batch."""
     spaces = env_spaces(args.env_id)
     if not isinstance(spaces[1], gym.spaces.Box):
@@ -766,11 +759,8 @@ def env_statistics(envs: gym.vector.VectorEnv, args: Args) -> dict:
 
 
 def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
-    for name, values in stats.items():
-        if len(values) == envs.num_envs:
-            envs.set_attr(name, values)
-        else:  # e.g. evaluation envs of another count: start every env from the first env's statistics
-            envs.set_attr(name, [values[0]] * envs.num_envs)
+    for name, values in stats.items():  # envs of another count (evaluation) start from the first env's statistics
+        envs.set_attr(name, values if len(values) == envs.num_envs else [values[0]] * envs.num_envs)
 
 
 def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: Args, step: int, iteration: int = 0):
@@ -786,13 +776,9 @@ def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: 
     }
     if optimizer is not None:
         state["optimizer"], state["iteration"] = optimizer.state_dict(), iteration
-        state["rng"] = {
-            "python": random.getstate(),
-            "numpy": np.random.get_state(),
-            "torch": torch.get_rng_state(),
-            # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
-            "cuda": torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None,
-        }
+        state["rng"] = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+        # the generator of the GPU the run uses, if it uses one: asking otherwise would initialise CUDA
+        state["rng"]["cuda"] = torch.cuda.get_rng_state() if torch.cuda.is_initialized() else None
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
@@ -816,8 +802,8 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: gym.vector.Ve
 
 
 def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; one that does not fit this script's (edited code, another env) is a
-    UsageError with torch's lines, which name the parameters and their shapes."""
+    """The saved network into agent; one that does not fit (edited code, another env) is a UsageError with torch's
+    lines, which name the parameters and their shapes."""
     try:
         agent.load_state_dict(state["agent"])
     except RuntimeError as e:
@@ -838,21 +824,10 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
     version = state.get("version") if isinstance(state, dict) else None
     if version != CHECKPOINT_VERSION:
-        raise UsageError(
-            f"--resume {path}: a checkpoint of format version {version}; this script reads version {CHECKPOINT_VERSION}"
-        )
+        raise UsageError(f"--resume {path}: a checkpoint of format version {version}, not {CHECKPOINT_VERSION}")
     if state["algorithm"] != ALGORITHM:
         raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state
-
-
-def select_device(args: Args) -> torch.device:
-    """CUDA if asked for and available; --no-cuda hides the GPUs from this process and its env workers, or torch's
-    optimisers would initialise CUDA all the same (they look for a CUDA graph capture at every step)."""
-    if not args.cuda:
-        os.environ["CUDA_VISIBLE_DEVICES"] = ""
-        return torch.device("cpu")
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 def new_run_name(args: Args) -> str:
@@ -878,59 +853,19 @@ class StopRequest:
     stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
-        self.requested_at, self.checkpoint_path = None, checkpoint_path
+        self.requested, self.requested_at, self.checkpoint_path = False, None, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
-    @property
-    def requested(self) -> bool:
-        return self.requested_at is not None
-
     def _handle(self, signum, frame):
-        if self.requested_at is None:
-            self.requested_at = time.monotonic()
+        if not self.requested:
+            self.requested, self.requested_at = True, time.monotonic()
             name = signal.Signals(signum).name
             print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
         elif time.monotonic() - self.requested_at > 1.0:
             path = self.checkpoint_path
             kept = "no checkpoint had been written yet: there is nothing to resume"
             raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
-
-
-class Progress:
-    """tqdm's bar on a terminal (--progress), a plain line otherwise; also measures the SPS, from the end of the
-    first iteration of this invocation on: that iteration includes torch.compile's compilation."""
-
-    def __init__(self, args: Args, num_iterations: int, global_step: int):
-        self.num_iterations, self.total_steps = num_iterations, num_iterations * args.num_envs * args.num_steps
-        self.returns = collections.deque(maxlen=20)
-        self.start = None  # (time, global_step) at the end of the first iteration
-        self.bar = tqdm(total=self.total_steps, initial=global_step, unit="step", disable=not args.progress)
-
-    def print(self, message: str) -> None:
-        if self.bar.disable:
-            print(message, flush=True)
-        else:
-            self.bar.write(message)
-
-    def iteration(self, iteration: int, global_step: int, show: bool) -> int | None:
-        """The end of an iteration, shown if show; returns the SPS so far if shown (None at the first one)."""
-        if self.start is None:
-            self.start = (time.time(), global_step)
-        if not show:
-            return None
-        elapsed, steps = time.time() - self.start[0], global_step - self.start[1]
-        sps = int(steps / elapsed) if steps else None
-        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
-        self.bar.update(global_step - self.bar.n)
-        self.bar.set_postfix_str(f"mean_return={mean_return}")
-        if self.bar.disable:
-            eta = datetime.timedelta(seconds=(self.total_steps - global_step) // sps) if sps else "n/a"
-            self.print(
-                f"iteration {iteration}/{self.num_iterations}, global_step={global_step}, SPS={sps or 'n/a'}, "
-                f"mean_return(last 20)={mean_return}, ETA={eta}"
-            )
-        return sps
 
 
 def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
@@ -958,16 +893,6 @@ def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: boo
         print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
 
 
-def lr_schedule(args: Args, num_iterations: int, checkpoint: dict | None, optimizer: torch.optim.Optimizer):
-    """The learning rate of each iteration under --anneal-lr: linear, reaching 0 just after the last iteration. A
-    resumed run continues the line from its last learning rate: a larger --total-timesteps stretches the rest."""
-    start_iteration, start_lr = 1, args.learning_rate
-    if checkpoint is not None and checkpoint["iteration"] > 0:
-        start_iteration, start_lr = checkpoint["iteration"], optimizer.param_groups[0]["lr"]
-    # a partial, not a lambda: it can be sent to another process
-    return functools.partial(linear_lr, start_lr, start_iteration, num_iterations)
-
-
 def linear_lr(start_lr: float, start_iteration: int, num_iterations: int, iteration: int) -> float:
     """The line from start_lr at start_iteration to 0 just after num_iterations, at iteration."""
     return start_lr * (num_iterations + 1 - iteration) / (num_iterations + 1 - start_iteration)
@@ -980,16 +905,14 @@ def explained_variance(batch: Batch) -> float:
 
 
 def compile_gradient(args: Args):
-    """loss_and_gradient, compiled with torch.compile unless --no-compile: the loss, the backward pass and the
-    clipping in one graph (the optimiser's step stays out: torch.optim breaks a graph). Where the first call fails
-    (torch.compile needs a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and
-    loss_and_gradient uncompiled from then on."""
+    """loss_and_gradient under torch.compile unless --no-compile: the loss, the backward pass and the clipping in one
+    graph (the optimiser's step stays out: torch.optim breaks a graph). If the first call fails (torch.compile needs
+    a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and uncompiled from then on."""
     if not args.compile:
         return loss_and_gradient
     import torch._inductor.config
 
-    # on CUDA, compiled code would draw random numbers (dropout masks) from a generator of its own; this
-    # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
+    # dropout masks from torch's generator on CUDA too, as on the CPU: a seed gives the same results with --compile
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
     compiled, tried = torch.compile(loss_and_gradient, dynamic=False), False
@@ -1086,26 +1009,25 @@ class Run:
         validate_args(args)
         self.args, self.checkpoint = args, None
         if args.resume is not None:
-            checkpoint_path, self.checkpoint = load_checkpoint(args.resume)
+            path, self.checkpoint = load_checkpoint(args.resume)
             if not args.eval_only and "optimizer" not in self.checkpoint:
-                raise UsageError(
-                    f"--resume {args.resume}: a saved model, not a checkpoint; evaluate it with --eval-only"
-                )
-            self.dir = checkpoint_path.parent
+                raise UsageError(f"--resume {path}: a saved model, not a checkpoint; evaluate it with --eval-only")
+            self.dir = path.parent
         else:
             self.dir = Path("runs", new_run_name(args))
         self.checkpoint_path = self.dir / "checkpoint.pt"
         self.batch_size = args.num_envs * args.num_steps
         self.num_iterations = args.total_timesteps // self.batch_size
-        # at the end of the last iteration done (a model.pt has no iteration: it only evaluates)
-        self.global_step = self.checkpoint["global_step"] if self.checkpoint else 0
-        self.iteration = self.checkpoint.get("iteration", 0) if self.checkpoint else 0
+        saved = self.checkpoint or {"global_step": 0}  # at the end of the last iteration done (a model.pt has none)
+        self.global_step, self.iteration = saved["global_step"], saved.get("iteration", 0)
         random.seed(args.seed)
         np.random.seed(args.seed)
         torch.manual_seed(args.seed)
         torch.backends.cudnn.deterministic = args.torch_deterministic
         torch.set_num_threads(args.torch_threads)
-        self.device = select_device(args)
+        if not args.cuda:  # hidden from the env workers too; torch's optimisers would initialise CUDA all the same
+            os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
         self.train_video_dir = None  # where training env 0 records (gymnasium's capped-cubic schedule)
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # renders without a display, also on a CPU-only machine
@@ -1113,9 +1035,9 @@ class Run:
                 self.train_video_dir = new_video_dir(self.dir.name, "train", self.global_step)
 
     def start(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv, compiled: bool):
-        """Take over what the run trains, restored from --resume's checkpoint; then the summary line, the
-        learning-rate schedule, wandb, signals, progress and a first checkpoint. Returns the run's TensorBoard
-        writer, or None if there is nothing to train: --eval-only has evaluated, or the run had already finished."""
+        """Take over what the run trains, restored from --resume's checkpoint; the summary line, the learning rate,
+        wandb, signals, progress, a first checkpoint. Returns the TensorBoard writer; None if there is nothing to
+        train: --eval-only has evaluated, or the run had already finished."""
         self.agent, self.optimizer, self.envs, args, checkpoint = agent, optimizer, envs, self.args, self.checkpoint
         if checkpoint is not None:
             try:
@@ -1134,7 +1056,10 @@ class Run:
         print_summary(args, self.dir, self.device, compiled, checkpoint)
         if self.train_video_dir is not None:
             print(f"recording episodes of training env 0 to {self.train_video_dir}/")
-        self.lr_at = lr_schedule(args, self.num_iterations, self.checkpoint, self.optimizer)
+        # the learning rate under --anneal-lr: linear, reaching 0 just after the last iteration; a resumed run goes on
+        # from its last learning rate (a larger --total-timesteps stretches the rest); a partial goes to a process
+        first, lr = (self.iteration, optimizer.param_groups[0]["lr"]) if self.iteration > 0 else (1, args.learning_rate)
+        self.lr_at = functools.partial(linear_lr, lr, first, self.num_iterations)
         if args.track:
             import wandb
 
@@ -1151,14 +1076,16 @@ class Run:
         # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
         self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
         if self.checkpoint is None:
-            self.writer.add_text(
-                "hyperparameters",
-                "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items()),
-            )
+            table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
                 self.save_checkpoint(0, 0, env_statistics(self.envs, args))
         self.stop = StopRequest(self.checkpoint_path)
-        self.progress = Progress(args, self.num_iterations, self.global_step)
+        total = self.num_iterations * self.batch_size  # the progress: tqdm's bar with --progress, else plain lines
+        self.bar = tqdm(total=total, initial=self.global_step, unit="step", disable=not args.progress)
+        self.returns = collections.deque(maxlen=20)  # of the last training episodes
+        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.print = self.bar.write if args.progress else lambda message: print(message, flush=True)
         return self.writer
 
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
@@ -1167,36 +1094,49 @@ class Run:
 
     def log_episode(self, episode_step: int, episodic_return: float, length: int) -> None:
         if self.args.print_episodes:
-            self.progress.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
+            self.print(f"global_step={episode_step}, episodic_return={episodic_return:.2f}")
         self.writer.add_scalar("charts/episodic_return", episodic_return, episode_step)
         self.writer.add_scalar("charts/episodic_length", length, episode_step)
-        self.progress.returns.append(episodic_return)
+        self.returns.append(episodic_return)
 
     def log_now(self, iteration: int) -> bool:
-        """Whether the iteration that just ended logs its statistics: every log_every steps, the last one, and one
-        that a signal stops; not every iteration, which would cost more than the iteration itself for short
-        rollouts (A3C's are 5 steps)."""
-        return (
-            iteration == self.num_iterations
-            or self.stop.requested
-            or crossed_multiple(self.args.log_every, self.global_step, self.batch_size)
-        )
+        """Whether the iteration that just ended logs: every log_every steps, the last one, and one that a signal
+        stops; not every iteration, which would cost more than the iteration for short rollouts (A3C's 5 steps)."""
+        last = iteration == self.num_iterations
+        return last or self.stop.requested or crossed_multiple(self.args.log_every, self.global_step, self.batch_size)
+
+    def show_progress(self, iteration: int, step: int, show: bool = True) -> int | None:
+        """The end of an iteration, shown if show; returns the SPS if shown, from the end of this invocation's first
+        iteration on (None at that one): it includes torch.compile's compilation."""
+        self.sps_start = self.sps_start or (time.time(), step)
+        if not show:
+            return None
+        elapsed, steps = time.time() - self.sps_start[0], step - self.sps_start[1]
+        sps = int(steps / elapsed) if steps else None
+        mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
+        self.bar.update(step - self.bar.n)
+        self.bar.set_postfix_str(f"mean_return={mean_return}")
+        if self.bar.disable:
+            eta = datetime.timedelta(seconds=(self.bar.total - step) // sps) if sps else "n/a"
+            self.print(
+                f"iteration {iteration}/{self.num_iterations}, global_step={step}, SPS={sps or 'n/a'}, "
+                f"mean_return(last 20)={mean_return}, ETA={eta}"
+            )
+        return sps
 
     def end_iteration(self, iteration: int) -> bool:
-        """Shows the progress and logs the SPS when the iteration logs, checkpoints every checkpoint_every steps;
-        True if a signal asked the run to stop (its checkpoint is then saved)."""
+        """The progress and SPS if the iteration logs, the checkpoints; True if a signal stopped the run (saved)."""
         args, step, last = self.args, self.global_step, iteration == self.num_iterations
         self.iteration = iteration
         stopping = self.stop.requested and not last
-        sps = self.progress.iteration(iteration, step, show=self.log_now(iteration))
+        sps = self.show_progress(iteration, step, show=self.log_now(iteration))
         if sps is not None:
             self.writer.add_scalar("charts/SPS", sps, step)
-        if stopping or (
-            args.checkpoint_every and (last or crossed_multiple(args.checkpoint_every, step, self.batch_size))
-        ):
+        every = args.checkpoint_every  # in steps
+        if stopping or (every and last) or crossed_multiple(every, step, self.batch_size):
             self.save_checkpoint(step, iteration, env_statistics(self.envs, args))
         if stopping:
-            self.progress.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
+            self.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
                 f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
                 f"continue with --resume {self.dir}"
@@ -1211,8 +1151,7 @@ class Run:
 
     @contextlib.contextmanager
     def guard(self):
-        """Around the training loop: a Diverged names the last checkpoint, which holds finite parameters; the
-        progress, the writer and the envs are closed however the loop ends."""
+        """Around the training loop: a Diverged names the last checkpoint; the bar, the writer and the envs close."""
         try:
             yield
             if not self.envs.closed:  # asynchronous workers (A3C) step envs of their own
@@ -1221,22 +1160,19 @@ class Run:
             kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
             raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
         finally:
-            self.progress.bar.close()
+            self.bar.close()
             self.writer.close()
             self.envs.close()
 
     def finish(self) -> None:
-        """The end of a finished run: model.pt with --save-model, an evaluation with --eval-episodes, and a line
-        that says where everything went."""
+        """A finished run's end: --save-model's model.pt, --eval-episodes' evaluation, a line of what went where."""
         args, step = self.args, self.global_step
         if args.save_model:
             save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
             print(f"model saved to {self.dir / 'model.pt'}")
         if args.eval_episodes:
             evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
-        # the last line: its steps, its mean return, and what it left where
-        returns = self.progress.returns
-        mean = f"{np.mean(returns):.1f}" if returns else "n/a"
+        mean = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
 
@@ -1244,12 +1180,9 @@ class Run:
 if __name__ == "__main__":
     try:
         sys.exit(main(parse_args()))
-    except UsageError as e:
+    except (UsageError, Diverged) as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except Diverged as e:
-        print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
-        sys.exit(3)
+        sys.exit(2 if isinstance(e, UsageError) else 3)
     except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
         print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

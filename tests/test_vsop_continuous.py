@@ -3,6 +3,7 @@
 import copy
 import dataclasses
 import math
+import signal
 
 import gymnasium as gym
 import numpy as np
@@ -70,20 +71,43 @@ def test_track_without_wandb_is_a_usage_error(monkeypatch):
     vsop.validate_args(make_args(env_id="Hopper-v4"))
 
 
-def test_lr_schedule_is_linear_and_an_extended_run_continues_it():
-    args, optimizer = make_args(learning_rate=4e-4), torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
-    fresh = vsop.lr_schedule(args, 4, None, optimizer)
+def test_the_learning_rate_is_linear_and_an_extended_run_continues_it(tmp_path, monkeypatch):
+    """run.lr_at, the schedule Run.start sets: a new run's, and that of a run resumed from its checkpoint."""
+    monkeypatch.chdir(tmp_path)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    args = make_args(env_id="Hopper-v4", learning_rate=4e-4, num_envs=1, num_steps=64, total_timesteps=256)
+
+    def lr_at(args, saved_at=None, saved_lr=None):
+        """run.lr_at of a new run, or of one resumed from a checkpoint of iteration saved_at, learning rate saved_lr."""
+        agent = vsop.Agent(11, 3, args)
+        optimizer = vsop.make_optimizer(agent, args)
+        if saved_at is not None:
+            optimizer.param_groups[0]["lr"] = saved_lr
+            path = tmp_path / f"saved-{saved_at}-{args.total_timesteps}" / "checkpoint.pt"
+            path.parent.mkdir()
+            vsop.save_checkpoint(path, agent, optimizer, {}, args, saved_at * 64, saved_at)
+            args = dataclasses.replace(args, resume=str(path))
+        run, envs = vsop.Run(args), vsop.make_envs(args, 1)
+        try:
+            run.start(agent, optimizer, envs, compiled=False)
+            run.writer.close()
+            run.bar.close()
+        finally:
+            envs.close()
+            for sig, handler in handlers.items():
+                signal.signal(sig, handler)
+        return run.lr_at
+
+    fresh = lr_at(args)
     assert [fresh(i) for i in range(1, 5)] == pytest.approx([4e-4, 3e-4, 2e-4, 1e-4])
     # stopped after iteration 2 of 4, resumed with the same budget: the same schedule
-    optimizer.param_groups[0]["lr"] = fresh(2)
-    same = vsop.lr_schedule(args, 4, {"iteration": 2}, optimizer)
+    same = lr_at(args, 2, fresh(2))
     assert [same(i) for i in (3, 4)] == pytest.approx([2e-4, 1e-4])
     # finished at iteration 4 (lr 1e-4), extended to 8 iterations: it goes on from 1e-4 down to 0, no jump
-    optimizer.param_groups[0]["lr"] = fresh(4)
-    extended = vsop.lr_schedule(args, 8, {"iteration": 4}, optimizer)
+    extended = lr_at(dataclasses.replace(args, total_timesteps=512), 4, fresh(4))
     assert [extended(i) for i in range(5, 9)] == pytest.approx([0.8e-4, 0.6e-4, 0.4e-4, 0.2e-4])
     # a checkpoint of iteration 0 (a run that diverged in its first iteration) starts the schedule afresh
-    assert vsop.lr_schedule(args, 4, {"iteration": 0}, optimizer)(1) == pytest.approx(4e-4)
+    assert lr_at(args, 0, fresh(4))(1) == pytest.approx(4e-4)
 
 
 @pytest.mark.parametrize(
