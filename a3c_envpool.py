@@ -79,7 +79,7 @@ class Args:
     wandb_entity: str | None = None
     """the wandb entity (team)"""
     progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
-        default_factory=sys.stdout.isatty
+        default_factory=lambda: sys.stdout.isatty()  # the stdout of the moment, not that of the import
     )
     """show a progress bar; plain log lines otherwise"""
     print_episodes: bool = False
@@ -751,9 +751,7 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
     version = state.get("version") if isinstance(state, dict) else None
     if version != CHECKPOINT_VERSION:
-        raise UsageError(
-            f"--resume {path}: a checkpoint of format version {version}; this script reads version {CHECKPOINT_VERSION}"
-        )
+        raise UsageError(f"--resume {path}: a checkpoint of format version {version}, not {CHECKPOINT_VERSION}")
     if state["algorithm"] != ALGORITHM:
         raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state

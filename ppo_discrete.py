@@ -84,7 +84,7 @@ class Args:
     capture_video: bool = False
     """record videos of the evaluation episodes (and of training env 0) to videos/{run_name}/"""
     progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
-        default_factory=sys.stdout.isatty
+        default_factory=lambda: sys.stdout.isatty()  # the stdout of the moment, not that of the import
     )
     """show a progress bar; plain log lines otherwise"""
     print_episodes: bool = False
@@ -1006,12 +1006,12 @@ class Run:
             )
         # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
         self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
+        self.stop = StopRequest(self.checkpoint_path)  # before the first checkpoint, which a signal may follow
         if self.checkpoint is None:
             table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
                 self.save_checkpoint(0, 0, env_statistics(self.envs, args))
-        self.stop = StopRequest(self.checkpoint_path)
         total = self.num_iterations * self.batch_size  # the progress: tqdm's bar with --progress, else plain lines
         self.bar = tqdm(total=total, initial=self.global_step, unit="step", disable=not args.progress)
         self.returns = collections.deque(maxlen=20)  # of the last training episodes

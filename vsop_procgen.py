@@ -79,7 +79,7 @@ class Args:
     wandb_entity: str | None = None
     """the wandb entity (team)"""
     progress: Annotated[bool, tyro.conf.arg(help_behavior_hint="(default: when stdout is a terminal)")] = field(
-        default_factory=sys.stdout.isatty
+        default_factory=lambda: sys.stdout.isatty()  # the stdout of the moment, not that of the import
     )
     """show a progress bar; plain log lines otherwise"""
     print_episodes: bool = False
@@ -854,9 +854,7 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
         raise UsageError(f"--resume {path}: not a readable checkpoint ({type(e).__name__})") from None
     version = state.get("version") if isinstance(state, dict) else None
     if version != CHECKPOINT_VERSION:
-        raise UsageError(
-            f"--resume {path}: a checkpoint of format version {version}; this script reads version {CHECKPOINT_VERSION}"
-        )
+        raise UsageError(f"--resume {path}: a checkpoint of format version {version}, not {CHECKPOINT_VERSION}")
     if state["algorithm"] != ALGORITHM:
         raise UsageError(f"--resume {path}: a checkpoint of {state['algorithm']}, not of {ALGORITHM}")
     return p, state
@@ -1005,12 +1003,12 @@ class Run:
             )
         # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
         self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if state else None)
+        self.stop = StopRequest(self.checkpoint_path)  # before the first checkpoint, which a signal may follow
         if state is None:
             table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
                 save_checkpoint(self.checkpoint_path, agent, optimizer, envs, args, 0)
-        self.stop = StopRequest(self.checkpoint_path)
         total = self.num_iterations * self.batch_size  # the progress: tqdm's bar with --progress, else plain lines
         self.bar = tqdm(total=total, initial=self.global_step, unit="step", disable=not args.progress)
         self.returns = collections.deque(maxlen=20)  # of the last training episodes

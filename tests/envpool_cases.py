@@ -431,7 +431,7 @@ def test_a_checkpoint_of_another_format_version_is_refused_and_a_renamed_copy_re
     assert (state["version"], state["algorithm"]) == (1, "vsop_envpool")
     old = tmp_path / "old.pt"
     torch.save({k: v for k, v in state.items() if k != "version"}, old)
-    with pytest.raises(vsop.UsageError, match="a checkpoint of format version None; this script reads version 1"):
+    with pytest.raises(vsop.UsageError, match="a checkpoint of format version None, not 1"):
         vsop.load_policy(str(old))
     renamed = tmp_path / "my_vsop.py"
     renamed.write_text(Path(vsop.__file__).read_text())

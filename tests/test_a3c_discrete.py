@@ -16,7 +16,7 @@ from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, s
 from tests.test_continuous_runs import LOGGED, run_in_process
 from tests.test_discrete import fixed_agent
 
-# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+# imported once, at collection
 a3c = load_script("a3c_discrete")
 PRESET = ROOT / "configs" / "classic" / "a3c.toml"
 

@@ -15,7 +15,7 @@ from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, r
 
 vsop = load_script("vsop_continuous")
 SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
-# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+# imported once, at collection
 MODULES = {script: load_script(script) for script in SCRIPTS}
 # tags a script logs beyond every script's LOGGED
 OWN_TAGS = {

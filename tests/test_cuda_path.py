@@ -22,7 +22,7 @@ from tests.harness import ROOT, load_script, run_dirs, run_in_process
 
 # the EnvPool family's CUDA path is tested in tests/envpool_cases.py, in a process of its own
 SCRIPTS = sorted(p.stem for family in ("continuous", "discrete", "procgen") for p in ROOT.glob(f"*_{family}.py"))
-# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+# imported once, at collection
 MODULES = {name: load_script(name) for name in SCRIPTS}
 vsop = MODULES["vsop_continuous"]
 ONE_PER_FAMILY = [vsop, MODULES["vsop_discrete"], MODULES["vsop_procgen"]]

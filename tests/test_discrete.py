@@ -16,7 +16,7 @@ from tests.harness import ROOT, histogram_tags, load_script, preset, run_dirs, r
 from tests.test_continuous_runs import LOGGED, OWN_TAGS, run_in_process
 
 SCRIPTS = ["vsop_discrete", "ppo_discrete"]
-# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+# imported once, at collection
 MODULES = {script: load_script(script) for script in SCRIPTS}
 vsop, ppo = MODULES["vsop_discrete"], MODULES["ppo_discrete"]
 

@@ -17,7 +17,7 @@ from tests.test_continuous_runs import LOGGED, OWN_TAGS
 from tests.test_discrete import fixed_agent
 
 SCRIPTS = ["dpo_continuous", "dpo_discrete"]
-# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+# imported once, at collection
 MODULES = {script: load_script(script) for script in SCRIPTS}
 dpo, dpo_discrete = MODULES["dpo_continuous"], MODULES["dpo_discrete"]
 CLASSIC = ROOT / "configs" / "classic" / "dpo.toml"

@@ -20,7 +20,7 @@ from tests.harness import ROOT, load_script, preset, run_dirs, run_in_process, s
 from tests.test_continuous_runs import LOGGED
 
 SCRIPTS = ["vsop_discrete", "ppo_discrete", "a3c_discrete", "dpo_discrete"]
-# imported now, not in a test that captures stdout: Args' progress default is bound to the sys.stdout of import
+# imported once, at collection
 MODULES = {script: load_script(script) for script in SCRIPTS}
 vsop = MODULES["vsop_discrete"]
 PRESETS = ROOT / "configs" / "minatar"

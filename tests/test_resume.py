@@ -113,3 +113,15 @@ def test_procgen_resuming_with_another_network_names_the_parameters_that_differ(
         '(Missing key(s) in state_dict: "torso.6.weight", "torso.6.bias".; Unexpected key(s) in state_dict: '
         '"torso.6.u", "torso.6.v", "torso.6.layer.weight", "torso.6.layer.bias".)'
     )
+
+
+def test_a_checkpoint_of_another_format_version_or_algorithm_is_refused_in_one_line(tmp_path):
+    run = tmp_path / "run"
+    saved_run(vsop, run)
+    state = torch.load(run / "checkpoint.pt", weights_only=False)
+    torch.save({**state, "version": 0}, run / "checkpoint.pt")
+    with pytest.raises(vsop.UsageError, match=r"^--resume .*: a checkpoint of format version 0, not 1$"):
+        vsop.parse_args(["--resume", str(run / "checkpoint.pt")])
+    torch.save({**state, "algorithm": "ppo_continuous"}, run / "checkpoint.pt")
+    with pytest.raises(vsop.UsageError, match=r"^--resume .*: a checkpoint of ppo_continuous, not of vsop_continuous$"):
+        vsop.parse_args(["--resume", str(run / "checkpoint.pt")])
