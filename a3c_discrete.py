@@ -723,8 +723,8 @@ PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", 
 
 def parse_args(argv: list[str] | None = None) -> Args:
     """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
-    keys become flags before the user's own, so that tyro checks them; a new run takes its name as exp name;
-    --eval-only defaults to 10 episodes."""
+    keys become flags before the user's own, so that tyro checks them; a new run takes the file's name as its exp
+    name; --eval-only defaults to 10 episodes."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
@@ -1002,13 +1002,17 @@ class StopRequest:
     stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
 
     def __init__(self, checkpoint_path: Path):
-        self.requested, self.requested_at, self.checkpoint_path = False, None, checkpoint_path
+        self.requested_at, self.checkpoint_path = None, checkpoint_path
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
+    @property
+    def requested(self) -> bool:
+        return self.requested_at is not None
+
     def _handle(self, signum, frame):
-        if not self.requested:
-            self.requested, self.requested_at = True, time.monotonic()
+        if self.requested_at is None:
+            self.requested_at = time.monotonic()
             name = signal.Signals(signum).name
             print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
         elif time.monotonic() - self.requested_at > 1.0:
