@@ -468,19 +468,7 @@ def test_an_update_reads_one_value_on_the_host_however_many_minibatches(algo, ho
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_an_update_with_a_non_finite_loss_raises_diverged(algo):
-    """A NaN loss in the third of 8 minibatches raises Diverged, after every minibatch ran (one check, at the end)."""
-    script = scripts[algo]
-    agent, optimizer, args, batch = cuda_fakes.tiny_setup(script, 4)
-    calls = []
-
-    def loss_nan_at_the_third_call(*inputs, **kwargs):
-        outputs = script.loss_and_gradient(*inputs, **kwargs)
-        calls.append(True)
-        return (outputs[0] * (math.nan if len(calls) == 3 else 1.0), *outputs[1:])
-
-    with pytest.raises(script.Diverged, match=r"^non-finite loss at iteration 7$"):
-        script.update(agent, optimizer, batch, args, 7, loss_nan_at_the_third_call)
-    assert len(calls) == 8
+    cuda_fakes.check_a_non_finite_loss_raises_diverged(scripts[algo])
 
 
 def test_a_diverged_run_exits_3_naming_its_last_checkpoint_which_is_finite(tmp_path, monkeypatch):

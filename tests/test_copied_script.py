@@ -1,6 +1,7 @@
 """A training script copied alone into a folder of its own, as a user copies it into another repository: it runs
-there with `uv run` (its PEP 723 block names what it needs) on an env of that folder (`module:EnvName-v0`),
-renamed it resumes and loads its own runs, and once its network is edited it refuses them naming the parameters."""
+there with `uv run` (its PEP 723 block names what it needs) on an env of that folder (`module:EnvName-v0`, a copy
+of tests/envs.py); renamed, it resumes and loads its own runs; its network edited, it refuses them naming the
+parameters."""
 
 import importlib.util
 import os
@@ -13,30 +14,6 @@ import pytest
 
 from tests.harness import ROOT, load_script
 
-POINT_ENV = '''
-import gymnasium as gym
-import numpy as np
-
-
-class PointMass(gym.Env):
-    """A point pushed towards the origin: reward minus its distance."""
-
-    observation_space = gym.spaces.Box(-10.0, 10.0, (2,), np.float32)
-    action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        self.position, self.t = self.np_random.uniform(-1, 1, 2).astype(np.float32), 0
-        return self.position.copy(), {}
-
-    def step(self, action):
-        self.position = np.clip(self.position + 0.1 * np.clip(action, -1, 1), -10, 10).astype(np.float32)
-        self.t += 1
-        return self.position.copy(), -float(np.linalg.norm(self.position)), False, self.t >= 50, {}
-
-
-gym.register("PointMass-v0", entry_point=PointMass)
-'''
 SHORT = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-compile", "--no-cuda"]
 
 
@@ -49,27 +26,25 @@ def uv_run(folder, *args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.slow
 def test_a_copied_renamed_script_runs_resumes_loads_and_refuses_an_edited_network(tmp_path, monkeypatch):
-    (tmp_path / "point_env.py").write_text(POINT_ENV)
+    shutil.copy(ROOT / "tests" / "envs.py", tmp_path / "my_envs.py")
     script = tmp_path / "vsop_softplus.py"
     shutil.copy(ROOT / "vsop_continuous.py", script)
-    first = uv_run(tmp_path, script.name, "--env-id", "point_env:PointMass-v0", "--total-timesteps", "512", *SHORT)
+    first = uv_run(tmp_path, script.name, "--env-id", "my_envs:Counting-v0", "--total-timesteps", "512", *SHORT)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert first.stdout.startswith("vsop_softplus.py: point_env:PointMass-v0 for 512 steps | exp_name vsop_softplus")
+    assert first.stdout.startswith("vsop_softplus.py: my_envs:Counting-v0 for 512 steps | exp_name vsop_softplus")
     (run_dir,) = (tmp_path / "runs").iterdir()  # ":" is no character of a folder name
-    assert (
-        run_dir.name.startswith("point_env_PointMass-v0__vsop_softplus__1__") and (run_dir / "checkpoint.pt").is_file()
-    )
+    assert run_dir.name.startswith("my_envs_Counting-v0__vsop_softplus__1__") and (run_dir / "checkpoint.pt").is_file()
 
     # the renamed copy resumes its own run, and loads its policy in Python
     resumed = uv_run(tmp_path, script.name, "--resume", f"runs/{run_dir.name}", "--total-timesteps", "768")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"resuming runs/{run_dir.name} at global_step=512" in resumed.stdout
-    monkeypatch.syspath_prepend(str(tmp_path))  # point_env, as the copy's folder is on its own sys.path
+    monkeypatch.syspath_prepend(str(tmp_path))  # my_envs, as the copy's folder is on its own sys.path
     spec = importlib.util.spec_from_file_location("vsop_softplus", script)
     copy = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, "vsop_softplus", copy)
     spec.loader.exec_module(copy)
-    assert copy.load_policy(str(run_dir))(np.zeros(2, np.float32)).shape == (2,)
+    assert copy.load_policy(str(run_dir))(np.zeros(1, np.float32)).shape == (1,)
     # a checkpoint names its algorithm, not its file: another algorithm still refuses it
     ppo = load_script("ppo_continuous")
     with pytest.raises(ppo.UsageError, match="a checkpoint of vsop_continuous, not of ppo_continuous"):
