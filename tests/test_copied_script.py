@@ -25,6 +25,8 @@ def uv_run(folder, *args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+# loading the policy here imports my_envs, which registers again the ids tests/envs.py registered in this process
+@pytest.mark.filterwarnings("ignore:.*Overriding environment:UserWarning")
 def test_a_copied_renamed_script_runs_resumes_loads_and_refuses_an_edited_network(tmp_path, monkeypatch):
     shutil.copy(ROOT / "tests" / "envs.py", tmp_path / "my_envs.py")
     script = tmp_path / "vsop_softplus.py"
