@@ -162,6 +162,9 @@ class Args:
     """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""
     num_advantage_samples: int = 1
     """the number of posterior value samples averaged for GAE"""
+    value_bias_from_returns: bool = False
+    """after the first rollout, shift the critic's output bias so that the mean value is the rollout's mean
+    discounted return; for tasks whose returns are all negative (see FEW_POSITIVE_NOTE)"""
 
 
 def validate_algorithm_args(args: Args) -> None:
@@ -448,6 +451,22 @@ def posterior_value(agent: Agent, obs: torch.Tensor, args: Args) -> torch.Tensor
     return torch.stack([agent.get_value(obs) for _ in range(args.num_advantage_samples)]).mean(0)
 
 
+def shift_value_bias(agent: Agent, batch: Batch, args: Args) -> None:
+    """Add to the critic's output bias the gap between the batch's mean discounted return (its rewards summed to
+    the end of their episode or of the rollout) and its mean value; then compute the batch's values and
+    advantages again.
+
+    The critic starts near 0. Where every return is negative it sits above them all: nearly every advantage is
+    negative, and relu(A) leaves the policy almost no gradient until the critic has caught up.
+    """
+    zeros = np.zeros_like(batch.rewards)
+    discounted_returns = gae(batch.rewards, zeros, zeros, batch.dones, args.gamma, 1.0)
+    with torch.inference_mode(), fixed_spectral_norm(agent):
+        agent.critic[-1].bias += float(discounted_returns.mean() - batch.values.mean())
+        batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))
+    batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
+
+
 def rollout_and_advantages(
     agent: Agent, envs: gym.vector.VectorEnv, next_obs: np.ndarray, args: Args, device: torch.device, on_episode
 ) -> tuple[Batch, np.ndarray]:
@@ -539,6 +558,20 @@ def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
     return {"advantages": batch.advantages, "relu_advantages": np.maximum(batch.advantages, 0.0)}
 
 
+# ---------------------------------------------------------------- diagnostic: few positive advantages
+
+# relu(A) leaves the policy a gradient only where A > 0. Over 3M steps of Hopper-v4, Walker2d-v4 and
+# HalfCheetah-v4, the fraction of positive advantages stayed below 0.15 for at most 4 iterations in a row; in
+# the first 40 iterations of Pusher-v5 and Reacher-v4, whose returns are all negative, for 33 and 14.
+FEW_POSITIVE, FEW_POSITIVE_ITERATIONS = 0.15, 10
+FEW_POSITIVE_NOTE = (
+    f"note: fewer than {FEW_POSITIVE:.0%} of the advantages were positive in each of the last "
+    f"{FEW_POSITIVE_ITERATIONS} iterations, so relu(A) gives the policy almost no gradient. This happens when "
+    "every return is negative: the critic starts near 0, above them all. --value-bias-from-returns with "
+    "--gae-lambda 0.95 is the remedy we measured; see the README's section 'VSOP on your own task'."
+)
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -557,13 +590,22 @@ def main(args: Args) -> int:
         return 0
 
     next_obs, _ = envs.reset(seed=args.seed + run.iteration)
+    # iterations in a row in which fewer than FEW_POSITIVE of the advantages were positive; the note, once a run
+    few_positive, noted = 0, False
     with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
                 for group in optimizer.param_groups:
                     group["lr"] = run.lr_at(iteration)
             batch, next_obs = rollout_and_advantages(agent, envs, next_obs, args, run.device, run.on_episode)
+            if iteration == 1 and args.value_bias_from_returns:  # a remedy where every return is negative
+                shift_value_bias(agent, batch, args)
             run.global_step += run.batch_size
+            positive = float(np.mean(batch.advantages > 0))
+            few_positive = few_positive + 1 if positive < FEW_POSITIVE else 0
+            if few_positive == FEW_POSITIVE_ITERATIONS and not noted:
+                run.print(FEW_POSITIVE_NOTE)
+                noted = True
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             if run.log_now(iteration):  # every log_every steps: reading the statistics makes a GPU wait
                 step = run.global_step
@@ -571,6 +613,8 @@ def main(args: Args) -> int:
                 for name, value in stats.items():
                     writer.add_scalar(f"losses/{name}", value, step)
                 writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+                writer.add_scalar("charts/positive_advantage_fraction", positive, step)
+                writer.add_scalar("charts/mean_advantage", batch.advantages.mean(), step)
                 for name, values in advantage_histograms(batch).items():
                     writer.add_histogram(f"histograms/{name}", values, step)
             if run.end_iteration(iteration):  # progress and checkpoints; True on a stop signal

@@ -9,7 +9,8 @@ Usage:
 A change that should change no number (a refactor, a new flag left at its default) shows it here: each script
 runs a short fixed-seed command of its family (a few iterations on a real env, one torch thread, uncompiled),
 and every scalar it logs to TensorBoard (episodic returns, losses, learning rate; not the timings and SPS,
-which the machine decides) is compared exactly, step by step. With --rev, the scripts of that revision
+which the machine decides) is compared exactly, step by step; a tag that only this tree logs (a new
+diagnostic) is named, not counted as a difference. With --rev, the scripts of that revision
 (`git show REV:SCRIPT`, each a file of its own) run from a temporary folder beside this tree's. Exit code 0
 when every script gives the same values, 1 when one differs (its first differing value is printed), 2 on bad
 input.
@@ -76,9 +77,10 @@ def values(script: Path) -> dict[str, list[list[float]]]:
 
 
 def first_difference(a: dict, b: dict) -> str | None:
-    if set(a) != set(b):
-        return f"tags differ: {sorted(set(a) ^ set(b))}"
-    for tag in a:
+    """The first of b's values that a does not log the same; a tag of a's alone is new, not a difference."""
+    if set(b) - set(a):
+        return f"tags no longer logged: {sorted(set(b) - set(a))}"
+    for tag in b:
         if len(a[tag]) != len(b[tag]):
             return f"{tag}: {len(a[tag])} values against {len(b[tag])}"
         for (step, x), (step_b, y) in zip(a[tag], b[tag]):
@@ -129,8 +131,11 @@ def main(argv: list[str] | None = None) -> int:
                     raise UsageError(f"--against: {saved} not found (record it with --record)")
                 theirs = json.loads(saved.read_text())
             difference = first_difference(ours, theirs)
-            count = sum(map(len, ours.values()))
-            print(f"{name}: " + (f"identical ({count} values of {len(ours)} tags)" if not difference else difference))
+            count, new = sum(map(len, theirs.values())), sorted(set(ours) - set(theirs))
+            same = f"identical ({count} values of {len(theirs)} tags)" + (
+                f"; new tags: {', '.join(new)}" if new else ""
+            )
+            print(f"{name}: " + (difference or same))
             differing += difference is not None
     if args.record is None:
         print(f"{len(scripts) - differing} of {len(scripts)} scripts give identical values")

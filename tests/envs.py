@@ -28,6 +28,8 @@ class Counting(gym.Env):
 gym.register("Counting-v0", entry_point=Counting)
 gym.register("CountingTruncated-v0", entry_point=Counting, kwargs={"terminate": False})
 gym.register("NanReward-v0", entry_point=Counting, kwargs={"length": 50, "reward": float("nan")})
+# every return negative: the critic, starting near 0, sits above them all (VSOP's few-positive-advantages note)
+gym.register("NegativeReward-v0", entry_point=Counting, kwargs={"length": 50, "reward": -1.0, "terminate": False})
 gym.register("DiscreteObservations-v0", entry_point="tests.envs:DiscreteObservations")
 
 

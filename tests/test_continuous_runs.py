@@ -19,6 +19,7 @@ SCRIPTS = sorted(p.stem for p in ROOT.glob("*_continuous.py"))
 MODULES = {script: load_script(script) for script in SCRIPTS}
 # tags a script logs beyond every script's LOGGED
 OWN_TAGS = {
+    "vsop_continuous": {"charts/positive_advantage_fraction", "charts/mean_advantage"},
     "ppo_continuous": {"losses/old_approx_kl", "losses/clipfrac"},
     "vsppo_continuous": {"losses/old_approx_kl", "losses/clipfrac"},
 }

@@ -48,6 +48,10 @@ SCRIPT_SPECIFIC = {
     "main": {
         "a3c_continuous.py": "hands the training to the asynchronous workers under --num-workers N > 1",
         "a3c_discrete.py": "hands the training to the asynchronous workers under --num-workers N > 1",
+        **{
+            f"vsop_{family}.py": "relu(A)'s diagnostic (few positive advantages) and --value-bias-from-returns"
+            for family in ("continuous", "discrete")
+        },
     },
 }
 # names that differ between an algorithm's continuous and discrete scripts, and why
@@ -63,7 +67,7 @@ ACTION_SPACE_SPECIFIC = {
     "Policy": "the Gaussian mean clipped to the action box, or the most probable action",
 }
 # (name, script) of SCRIPT_SPECIFIC whose version is the shared one with lines added, and nothing else changed
-ADDS_LINES_ONLY = {("main", "a3c_continuous.py"), ("main", "a3c_discrete.py")}
+ADDS_LINES_ONLY = {("main", script) for script in SCRIPT_SPECIFIC["main"]}
 BANNER = "# Plumbing:"
 
 
@@ -166,7 +170,7 @@ def test_script_specific_names_are_defined_and_differ_where_they_say():
 
 def test_an_exception_that_may_only_add_lines_is_held_to_it(tmp_path):
     """main of a3c_continuous.py may add lines to the shared main; changing one of the shared lines is reported."""
-    template, a3c = ROOT / "vsop_continuous.py", ROOT / "a3c_continuous.py"
+    template, a3c = ROOT / "ppo_continuous.py", ROOT / "a3c_continuous.py"
     assert differences([template, a3c]) == []
     changed = tmp_path / "a3c_continuous.py"
     changed.write_text(

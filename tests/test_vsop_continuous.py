@@ -12,7 +12,7 @@ import torch
 from torch.nn.utils.parametrizations import spectral_norm
 
 import tests.envs  # noqa: F401  (registers the test envs)
-from tests.harness import load_script, preset, scalars
+from tests.harness import load_script, preset, run_dirs, run_script, scalars
 
 vsop = load_script("vsop_continuous")
 
@@ -453,6 +453,52 @@ def test_advantage_samples_average_posterior_value_samples():
         values, _ = vsop.values_for_gae(batch, lambda obs: vsop.posterior_value(agent, obs, three))
     assert not torch.equal(samples[0], samples[1])
     assert values[:, 0] == pytest.approx(torch.stack(samples).mean(0)[:8].numpy())
+
+
+def test_value_bias_from_returns_moves_the_values_to_the_discounted_returns_and_recomputes_gae():
+    """Rewards -1, -2 | -3, the episode ending after step 1; gamma 0.5: discounted returns -2, -2 and -3 (the last
+    cut at the rollout's end), mean -7/3. Every state is the same, so every value becomes -7/3."""
+    args = make_args(dropout_rate=0.0, spectral_norm=False, gamma=0.5, gae_lambda=0.5)
+    agent = vsop.Agent(1, 1, args)
+    dones = np.array([[0.0], [1.0], [0.0]])
+    batch = vsop.Batch(
+        torch.zeros(3, 1, 1), torch.zeros(3, 1, 1), torch.zeros(3, 1), np.array([[-1.0], [-2.0], [-3.0]]),
+        dones, dones, torch.zeros(1, 1), [],
+    )  # fmt: skip
+    with torch.inference_mode():
+        old = agent.get_value(torch.zeros(1, 1)).item()
+    batch.values, bias = np.full((3, 1), old), agent.critic[-1].bias.item()
+    vsop.shift_value_bias(agent, batch, args)
+    v = -7 / 3
+    assert agent.critic[-1].bias.item() == pytest.approx(bias + v - old)
+    assert batch.values[:, 0] == pytest.approx([v, v, v])
+    d0, d1, d2 = -1 + 0.5 * v - v, -2 - v, -3 + 0.5 * v - v  # step 1 ends its episode: no next value
+    assert batch.advantages[:, 0] == pytest.approx([d0 + 0.25 * d1, d1, d2])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "flags, noted",
+    [
+        (["--env-id", "tests.envs:NegativeReward-v0"], True),
+        (["--env-id", "tests.envs:NegativeReward-v0", "--value-bias-from-returns", "--gae-lambda", "0.95"], False),
+        (["--env-id", "InvertedPendulum-v4"], False),
+    ],
+    ids=["every return negative", "the remedy", "InvertedPendulum-v4"],
+)
+def test_few_positive_advantages_print_one_note(tmp_path, flags, noted):
+    """Reward -1 at every step: the critic starts above every return, nearly no advantage is positive, and after
+    10 such iterations one note says so; the remedy, and a task whose returns are positive, stay silent."""
+    short = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--total-timesteps", "3072"]
+    result = run_script("vsop_continuous", *flags, *short, "--no-compile", "--no-cuda", "--no-progress", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.count(vsop.FEW_POSITIVE_NOTE) == noted
+    (run_dir,) = run_dirs(tmp_path)
+    fractions = [f for _, f in scalars(run_dir)["charts/positive_advantage_fraction"]]
+    mean_advantages = [a for _, a in scalars(run_dir)["charts/mean_advantage"]]
+    assert len(fractions) == len(mean_advantages) == 12 and all(0 <= f <= 1 for f in fractions)
+    if noted:
+        assert max(fractions) < vsop.FEW_POSITIVE and max(mean_advantages) < 0
 
 
 def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards(tmp_path):

@@ -15,8 +15,10 @@ def test_first_difference_names_the_tag_the_step_and_both_values():
     assert fixed_seed.first_difference(a, {**a, "charts/episodic_return": []}) == (
         "charts/episodic_return: 1 values against 0"
     )
-    assert fixed_seed.first_difference(a, {"charts/episodic_return": [[17, 12.0]]}) == (
-        "tags differ: ['losses/value_loss']"
+    # a tag that only the new tree logs is new, one that it no longer logs is a difference
+    assert fixed_seed.first_difference(a, {"charts/episodic_return": [[17, 12.0]]}) is None
+    assert fixed_seed.first_difference({"charts/episodic_return": [[17, 12.0]]}, a) == (
+        "tags no longer logged: ['losses/value_loss']"
     )
 
 
