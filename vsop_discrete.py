@@ -560,15 +560,17 @@ def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
 
 # ---------------------------------------------------------------- diagnostic: few positive advantages
 
-# relu(A) leaves the policy a gradient only where A > 0. Over 3M steps of Hopper-v4, Walker2d-v4 and
-# HalfCheetah-v4, the fraction of positive advantages stayed below 0.15 for at most 4 iterations in a row; in
-# the first 40 iterations of Pusher-v5 and Reacher-v4, whose returns are all negative, for 33 and 14.
-FEW_POSITIVE, FEW_POSITIVE_ITERATIONS = 0.15, 10
+# relu(A) leaves the policy a gradient only where A > 0. Where every return is negative, the critic starts near 0,
+# above them all, and few advantages are positive until it catches up: for 14 to 28 iterations in a row on
+# MountainCarContinuous-v0, Acrobot-v1 and Pendulum-v1 with the Classic Control preset, which then learn, against
+# at most 4 on Hopper-v4, Walker2d-v4 and HalfCheetah-v4 over 3M steps. The note comes when this has lasted a
+# tenth of the run (at least 10 iterations): what the catch-up costs a long run, and the whole of a short one.
+FEW_POSITIVE = 0.15
 FEW_POSITIVE_NOTE = (
-    f"note: fewer than {FEW_POSITIVE:.0%} of the advantages were positive in each of the last "
-    f"{FEW_POSITIVE_ITERATIONS} iterations, so relu(A) gives the policy almost no gradient. This happens when "
-    "every return is negative: the critic starts near 0, above them all. --value-bias-from-returns with "
-    "--gae-lambda 0.95 is the remedy we measured; see the README's section 'VSOP on your own task'."
+    "note: fewer than {share:.0%} of the advantages were positive in each of the last {count} of the run's {total} "
+    "iterations, so relu(A) gave the policy almost no gradient. This happens when every return is negative and the "
+    "critic, starting near 0, sits above them until it catches up. The remedy we measured is "
+    "--value-bias-from-returns --gae-lambda 0.95: see the README's section 'VSOP on your own task'."
 )
 
 
@@ -590,8 +592,8 @@ def main(args: Args) -> int:
         return 0
 
     next_obs, _ = envs.reset(seed=args.seed + run.iteration)
-    # iterations in a row in which fewer than FEW_POSITIVE of the advantages were positive; the note, once a run
-    few_positive, noted = 0, False
+    # iterations in a row in which fewer than FEW_POSITIVE of the advantages were positive, and how many make the note
+    few_positive, patience = 0, max(10, run.num_iterations // 10)
     with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
@@ -603,9 +605,9 @@ def main(args: Args) -> int:
             run.global_step += run.batch_size
             positive = float(np.mean(batch.advantages > 0))
             few_positive = few_positive + 1 if positive < FEW_POSITIVE else 0
-            if few_positive == FEW_POSITIVE_ITERATIONS and not noted:
-                run.print(FEW_POSITIVE_NOTE)
-                noted = True
+            if few_positive == patience:  # once a run: patience grows past any later streak
+                run.print(FEW_POSITIVE_NOTE.format(share=FEW_POSITIVE, count=patience, total=run.num_iterations))
+                patience = run.num_iterations + 1
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             if run.log_now(iteration):  # every log_every steps: reading the statistics makes a GPU wait
                 step = run.global_step

@@ -147,6 +147,12 @@ def test_shipped_configs_load(name):
     assert args.total_timesteps == 3_000_000 and args.num_steps == 2048
 
 
+def test_negative_returns_preset_is_the_defaults_with_the_remedy():
+    path = vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / "vsop_negative_returns.toml"
+    assert preset(vsop, path) == {"value_bias_from_returns": True, "gae_lambda": 0.95}
+    assert not vsop.Args().value_bias_from_returns  # off by default: the paper's VSOP
+
+
 def test_ablation_configs_are_table_2_columns():
     def cfg(name):
         return preset(vsop, vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / f"{name}.toml")
@@ -478,27 +484,36 @@ def test_value_bias_from_returns_moves_the_values_to_the_discounted_returns_and_
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "flags, noted",
+    "flags, note",
     [
-        (["--env-id", "tests.envs:NegativeReward-v0"], True),
-        (["--env-id", "tests.envs:NegativeReward-v0", "--value-bias-from-returns", "--gae-lambda", "0.95"], False),
-        (["--env-id", "InvertedPendulum-v4"], False),
+        (["--env-id", "tests.envs:NegativeReward-v0"], (10, 12)),
+        (["--env-id", "tests.envs:NegativeReward-v0", "--num-steps", "64", "--total-timesteps", "12800"], (20, 200)),
+        (["--env-id", "tests.envs:NegativeReward-v0", "--value-bias-from-returns", "--gae-lambda", "0.95"], None),
+        (["--env-id", "InvertedPendulum-v4"], None),
     ],
-    ids=["every return negative", "the remedy", "InvertedPendulum-v4"],
+    ids=["every return negative", "a tenth of a longer run", "the remedy", "InvertedPendulum-v4"],
 )
-def test_few_positive_advantages_print_one_note(tmp_path, flags, noted):
-    """Reward -1 at every step: the critic starts above every return, nearly no advantage is positive, and after
-    10 such iterations one note says so; the remedy, and a task whose returns are positive, stay silent."""
+def test_few_positive_advantages_for_a_tenth_of_the_run_print_one_note(tmp_path, flags, note):
+    """Reward -1 at every step: the critic starts above every return and nearly no advantage is positive; once
+    that has lasted a tenth of the run (at least 10 iterations), one note says so. The remedy, and a task whose
+    returns are positive, stay silent."""
     short = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--total-timesteps", "3072"]
-    result = run_script("vsop_continuous", *flags, *short, "--no-compile", "--no-cuda", "--no-progress", cwd=tmp_path)
+    result = run_script("vsop_continuous", *short, *flags, "--no-compile", "--no-cuda", "--no-progress", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.count(vsop.FEW_POSITIVE_NOTE) == noted
     (run_dir,) = run_dirs(tmp_path)
-    fractions = [f for _, f in scalars(run_dir)["charts/positive_advantage_fraction"]]
-    mean_advantages = [a for _, a in scalars(run_dir)["charts/mean_advantage"]]
-    assert len(fractions) == len(mean_advantages) == 12 and all(0 <= f <= 1 for f in fractions)
-    if noted:
-        assert max(fractions) < vsop.FEW_POSITIVE and max(mean_advantages) < 0
+    logged = scalars(run_dir)
+    fractions = [f for _, f in logged["charts/positive_advantage_fraction"]]
+    mean_advantages = [a for _, a in logged["charts/mean_advantage"]]
+    assert len(fractions) == len(mean_advantages) == len(logged["charts/learning_rate"])
+    assert all(0 <= f <= 1 for f in fractions)
+    notes = [line for line in result.stdout.splitlines() if line.startswith("note: ")]
+    if note is None:
+        assert notes == [] and max(fractions) >= vsop.FEW_POSITIVE
+        return
+    count, total = note
+    assert notes == [vsop.FEW_POSITIVE_NOTE.format(share=vsop.FEW_POSITIVE, count=count, total=total)]
+    assert "fewer than 15% of the advantages were positive in each of the last" in notes[0]
+    assert max(fractions[:count]) < vsop.FEW_POSITIVE and max(mean_advantages[:count]) < 0
 
 
 def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards(tmp_path):

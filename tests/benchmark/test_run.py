@@ -616,6 +616,33 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
         assert result.stdout.count("# exported, would skip: ") == exported
 
 
+def test_negative_returns_grid_runs_every_method_on_every_task_seed_by_seed(tmp_path: Path):
+    env = {**os.environ, "PYTHON": sys.executable}
+    cmd = ["bash", str(ROOT / "benchmark" / "negative_returns.sh"), "--dry-run", "--cwd", str(tmp_path)]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    commands = [line for line in result.stdout.splitlines() if line.startswith(("(cd ", "# "))]
+    runs = [
+        (c.split("--env-id ")[1].split()[0], c.split("--seed ")[1].split()[0], c.split("--exp-name ")[1].split()[0])
+        for c in commands
+    ]
+    methods = ["vsop_continuous", "vsop_negative_returns", "ppo_continuous"]
+    assert runs[:4] == [("Pusher-v5", "1", m) for m in methods] + [("Reacher-v4", "1", "vsop_continuous")]
+    steps = {env: c.split("--total-timesteps ")[1].split()[0] for (env, _, _), c in zip(runs, commands)}
+    assert steps == {
+        "Pusher-v5": "1000000",
+        "Reacher-v4": "1000000",
+        "benchmark.point_mass:PointMass-v0": "100000",
+        "Hopper-v4": "1000000",
+    }
+    assert sorted(runs) == sorted(
+        [(env, seed, m) for env in steps if env != "Hopper-v4" for seed in "123" for m in methods]
+        + [("Hopper-v4", seed, m) for seed in "12" for m in methods[:2]]
+    )
+    remedy = [c for c in commands if "--exp-name vsop_negative_returns " in c]
+    assert all("--config " in c and c.split("--config ")[1].startswith(str(ROOT / "configs")) for c in remedy)
+
+
 @pytest.mark.slow
 def test_classic_preset_grid_pairs_each_script_family_with_its_envs(tmp_path: Path):
     env = {**os.environ, "PYTHON": sys.executable, "SEEDS": "1 2 3"}
