@@ -561,16 +561,18 @@ def advantage_histograms(batch: Batch) -> dict[str, np.ndarray]:
 # ---------------------------------------------------------------- diagnostic: few positive advantages
 
 # relu(A) leaves the policy a gradient only where A > 0. Where every return is negative, the critic starts near 0,
-# above them all, and few advantages are positive until it catches up: for 14 to 28 iterations in a row on
-# MountainCarContinuous-v0, Acrobot-v1 and Pendulum-v1 with the Classic Control preset, which then learn, against
-# at most 4 on Hopper-v4, Walker2d-v4 and HalfCheetah-v4 over 3M steps. The note comes when this has lasted a
-# tenth of the run (at least 10 iterations): what the catch-up costs a long run, and the whole of a short one.
+# above them all, and few advantages are positive until it catches up: fewer than FEW_POSITIVE for 14 to 28
+# iterations in a row on MountainCarContinuous-v0, Acrobot-v1 and Pendulum-v1 with the Classic Control preset,
+# which then learn; for at most 4 on Hopper-v4, Walker2d-v4 and HalfCheetah-v4 over 3M steps. The note comes when
+# this holds in 9 of 10 of the last tenth of the run's iterations (at least 10): what the catch-up costs a long
+# run, and the whole of a short one. 9 of 10, not all: where every episode ends in the same iteration (EnvPool's
+# Pusher-v4 with 10-step rollouts), that iteration's unbootstrapped ends make most of its advantages positive.
 FEW_POSITIVE = 0.15
 FEW_POSITIVE_NOTE = (
-    "note: fewer than {share:.0%} of the advantages were positive in each of the last {count} of the run's {total} "
-    "iterations, so relu(A) gave the policy almost no gradient. This happens when every return is negative and the "
-    "critic, starting near 0, sits above them until it catches up. The remedy we measured is "
-    "--value-bias-from-returns --gae-lambda 0.95: see the README's section 'VSOP on your own task'."
+    "note: fewer than {share:.0%} of the advantages were positive in {count} of the last {window} iterations, so "
+    "relu(A) gave the policy almost no gradient. This happens when every return is negative and the critic, "
+    "starting near 0, sits above them until it catches up. The remedy we measured is --value-bias-from-returns "
+    "--gae-lambda 0.95: see the README's section 'VSOP on your own task'."
 )
 
 
@@ -592,8 +594,8 @@ def main(args: Args) -> int:
         return 0
 
     next_obs, _ = envs.reset(seed=args.seed + run.iteration)
-    # iterations in a row in which fewer than FEW_POSITIVE of the advantages were positive, and how many make the note
-    few_positive, patience = 0, max(10, run.num_iterations // 10)
+    # whether fewer than FEW_POSITIVE of the advantages were positive, in each of the last tenth of the iterations
+    few_positive, noted = collections.deque(maxlen=max(10, run.num_iterations // 10)), False
     with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
@@ -604,10 +606,12 @@ def main(args: Args) -> int:
                 shift_value_bias(agent, batch, args)
             run.global_step += run.batch_size
             positive = float(np.mean(batch.advantages > 0))
-            few_positive = few_positive + 1 if positive < FEW_POSITIVE else 0
-            if few_positive == patience:  # once a run: patience grows past any later streak
-                run.print(FEW_POSITIVE_NOTE.format(share=FEW_POSITIVE, count=patience, total=run.num_iterations))
-                patience = run.num_iterations + 1
+            few_positive.append(positive < FEW_POSITIVE)
+            if len(few_positive) == few_positive.maxlen and sum(few_positive) >= 0.9 * len(few_positive) and not noted:
+                run.print(
+                    FEW_POSITIVE_NOTE.format(share=FEW_POSITIVE, count=sum(few_positive), window=len(few_positive))
+                )
+                noted = True
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             if run.log_now(iteration):  # every log_every steps: reading the statistics makes a GPU wait
                 step = run.global_step

@@ -154,6 +154,9 @@ class Args:
     """act with a freshly sampled dropout mask (Thompson sampling); --no-thompson acts with dropout off"""
     num_advantage_samples: int = 1
     """the number of posterior value samples averaged for GAE"""
+    value_bias_from_returns: bool = False
+    """after the first rollout, shift the critic's output bias so that the mean value is the rollout's mean
+    discounted return; for tasks whose returns are all negative (see FEW_POSITIVE_NOTE)"""
 
 
 def validate_algorithm_args(args: Args) -> None:
@@ -458,6 +461,22 @@ def posterior_value(agent: Agent, obs: torch.Tensor, args: Args) -> torch.Tensor
     return torch.stack([agent.get_value(obs) for _ in range(args.num_advantage_samples)]).mean(0)
 
 
+def shift_value_bias(agent: Agent, batch: Batch, args: Args) -> None:
+    """Add to the critic's output bias the gap between the batch's mean discounted return (its rewards summed to
+    the end of their episode or of the rollout) and its mean value; then compute the batch's values and
+    advantages again.
+
+    The critic starts near 0. Where every return is negative it sits above them all: nearly every advantage is
+    negative, and relu(A) leaves the policy almost no gradient until the critic has caught up.
+    """
+    zeros = torch.zeros_like(batch.rewards)
+    discounted_returns = gae(batch.rewards, zeros, zeros, batch.dones, args.gamma, 1.0)
+    with torch.inference_mode(), fixed_spectral_norm(agent):
+        agent.critic[-1].bias += float(discounted_returns.mean() - batch.values.mean())
+        batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))
+    batch.advantages = gae(batch.rewards, batch.values, next_values, batch.dones, args.gamma, args.gae_lambda)
+
+
 def rollout_and_advantages(
     agent: Agent, envs: "EnvPoolVector", args: Args, device: torch.device, on_episode, timings: dict
 ) -> Batch:
@@ -552,6 +571,24 @@ def advantage_histograms(batch: Batch) -> dict[str, torch.Tensor]:
     return {"advantages": batch.advantages.cpu(), "relu_advantages": batch.advantages.clamp(min=0.0).cpu()}
 
 
+# ---------------------------------------------------------------- diagnostic: few positive advantages
+
+# relu(A) leaves the policy a gradient only where A > 0. Where every return is negative, the critic starts near 0,
+# above them all, and few advantages are positive until it catches up: fewer than FEW_POSITIVE for 14 to 28
+# iterations in a row on MountainCarContinuous-v0, Acrobot-v1 and Pendulum-v1 with the Classic Control preset,
+# which then learn; for at most 4 on Hopper-v4, Walker2d-v4 and HalfCheetah-v4 over 3M steps. The note comes when
+# this holds in 9 of 10 of the last tenth of the run's iterations (at least 10): what the catch-up costs a long
+# run, and the whole of a short one. 9 of 10, not all: where every episode ends in the same iteration (EnvPool's
+# Pusher-v4 with 10-step rollouts), that iteration's unbootstrapped ends make most of its advantages positive.
+FEW_POSITIVE = 0.15
+FEW_POSITIVE_NOTE = (
+    "note: fewer than {share:.0%} of the advantages were positive in {count} of the last {window} iterations, so "
+    "relu(A) gave the policy almost no gradient. This happens when every return is negative and the critic, "
+    "starting near 0, sits above them until it catches up. The remedy we measured is --value-bias-from-returns "
+    "--gae-lambda 0.95: see the README's section 'VSOP on your own task'."
+)
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -568,6 +605,8 @@ def main(args: Args) -> int:
         return 0  # --eval-only has evaluated, or the run had already finished
 
     envs.reset()
+    # whether fewer than FEW_POSITIVE of the advantages were positive, in each of the last tenth of the iterations
+    few_positive, noted = collections.deque(maxlen=max(10, run.num_iterations // 10)), False
     with run.guard():  # on divergence, names the last checkpoint; closes the envs and the logs
         for iteration in range(run.iteration + 1, run.num_iterations + 1):
             if args.anneal_lr:
@@ -575,13 +614,26 @@ def main(args: Args) -> int:
                     group["lr"] = run.lr_at(iteration)
             timings = dict.fromkeys(("env", "act", "values", "update"), 0.0)  # seconds of each phase
             batch = rollout_and_advantages(agent, envs, args, run.device, run.on_episode, timings)
+            if iteration == 1 and args.value_bias_from_returns:  # a remedy where every return is negative
+                shift_value_bias(agent, batch, args)
             run.global_step += run.batch_size
+            # read (.item()) after the update, whose check_finite has waited for the GPU: no sync of its own
+            positive = (batch.advantages > 0).float().mean()
             start = time.perf_counter()
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
             timings["update"] = time.perf_counter() - start
+            positive = positive.item()
+            few_positive.append(positive < FEW_POSITIVE)
+            if len(few_positive) == few_positive.maxlen and sum(few_positive) >= 0.9 * len(few_positive) and not noted:
+                run.print(
+                    FEW_POSITIVE_NOTE.format(share=FEW_POSITIVE, count=sum(few_positive), window=len(few_positive))
+                )
+                noted = True
             if run.log_now(iteration):  # every log_every steps, and at the end
                 for name, value in stats.items():
                     run.writer.add_scalar(f"losses/{name}", value.item(), run.global_step)
+                run.writer.add_scalar("charts/positive_advantage_fraction", positive, run.global_step)
+                run.writer.add_scalar("charts/mean_advantage", batch.advantages.mean().item(), run.global_step)
                 run.log(batch, timings)  # the learning rate, explained variance, histograms, timings, SPS
             if run.end_iteration():  # checkpoints; True on a stop signal
                 return EXIT_STOPPED

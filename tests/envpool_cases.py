@@ -289,6 +289,74 @@ def test_a_rollout_s_advantages_are_gae_cut_at_each_end(algo):
     torch.testing.assert_close(batch.returns, batch.advantages + c)
 
 
+def test_shift_value_bias_makes_the_mean_value_the_mean_discounted_return():
+    """--value-bias-from-returns on a hand-made batch: rewards -1, -2 | -3, the episode ending at step 1, gamma 0.5:
+    the discounted returns (to the end of the episode or of the rollout) are -2, -2, -3, and the critic's output
+    bias moves by their mean -7/3 less the mean value; the values and advantages are computed again as
+    rollout_and_advantages computes them."""
+    args = make_args(num_envs=1, num_steps=3, width=8, gamma=0.5, gae_lambda=0.9, dropout_rate=0.0)
+    torch.manual_seed(0)
+    agent = vsop.Agent(2, 1, args)
+    rewards, dones = torch.tensor([[-1.0], [-2.0], [-3.0]]), torch.tensor([[0.0], [1.0], [0.0]])
+    batch = vsop.Batch(torch.randn(3, 1, 2), torch.zeros(3, 1, 1), torch.zeros(3, 1), rewards, dones, torch.randn(1, 2))
+
+    def values():
+        with torch.inference_mode(), vsop.fixed_spectral_norm(agent):
+            return vsop.values_for_gae(batch, lambda x: vsop.posterior_value(agent, x, args))
+
+    batch.values, _ = values()
+    mean_value, bias = batch.values.mean().item(), agent.critic[-1].bias.item()
+    vsop.shift_value_bias(agent, batch, args)
+    assert batch.values.mean().item() == pytest.approx(-7 / 3, abs=1e-5)
+    assert agent.critic[-1].bias.item() - bias == pytest.approx(-7 / 3 - mean_value, abs=1e-5)
+    expected_values, next_values = values()
+    torch.testing.assert_close(batch.values, expected_values)
+    torch.testing.assert_close(batch.advantages, vsop.gae(rewards, expected_values, next_values, dones, 0.5, 0.9))
+
+
+def test_value_bias_from_returns_shifts_once_after_the_first_rollout_and_the_note_comes_once(
+    tmp_path, monkeypatch, capsys
+):
+    """vsop_envpool.py on the fake, 10 iterations: without --value-bias-from-returns shift_value_bias is never
+    called, with it once, right after the first rollout. With a threshold above 1 (every iteration has few
+    positive advantages), the note comes once, at the 10th iteration (a tenth of the run, at least 10); the
+    fraction and the mean of the advantages are logged every log_every steps."""
+    monkeypatch.setattr(
+        vsop, "make_envs", lambda args, device, seed: vsop.EnvPoolVector(FakeMujoco([2, 3, 5]), 3, args, device)
+    )
+    monkeypatch.setattr(vsop, "FEW_POSITIVE", 1.01)
+    rollouts, shifted = [], []  # the rollouts so far of the run; at each shift, how many
+    rollout, shift = vsop.rollout_and_advantages, vsop.shift_value_bias
+    monkeypatch.setattr(vsop, "rollout_and_advantages", lambda *a: rollouts.append(1) or rollout(*a))
+    monkeypatch.setattr(vsop, "shift_value_bias", lambda *a: shifted.append(len(rollouts)) or shift(*a))
+    flags = [
+        "--num-envs",
+        "3",
+        "--num-steps",
+        "4",
+        "--num-minibatches",
+        "2",
+        "--total-timesteps",
+        "120",
+        "--width",
+        "8",
+    ]
+    flags += ["--no-compile", "--no-cuda", "--torch-threads", "1", "--checkpoint-every", "0", "--log-every", "1"]
+    for flag, expected in (([], []), (["--value-bias-from-returns"], [1])):
+        rollouts.clear()
+        folder = tmp_path / ("shifted" if flag else "default")
+        folder.mkdir()
+        assert run_in_process(vsop, [*flags, *flag, "--no-progress"], folder) == 0
+        assert shifted == expected and len(rollouts) == 10
+        note = vsop.FEW_POSITIVE_NOTE.format(share=1.01, count=10, window=10)
+        assert [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")] == [note]
+        (run_dir,) = (folder / "runs").iterdir()
+        logged = scalars(run_dir)
+        assert [step for step, _ in logged["charts/mean_advantage"]] == list(range(12, 121, 12))
+        fractions = logged["charts/positive_advantage_fraction"]
+        assert [step for step, _ in fractions] == list(range(12, 121, 12)) and all(0 <= f <= 1 for _, f in fractions)
+
+
 def pooled(batches: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The mean and variance of the rows of batches together with the prior (mean 0, variance 1, count 1e-4)."""
     x = np.concatenate(batches)
@@ -378,7 +446,7 @@ def hopper_run(request, tmp_path_factory):
 
 
 def test_a_run_finishes_writes_its_files_and_logs_its_phases(hopper_run):
-    _, _, code, run_dir, _, cuda_inits = hopper_run
+    algo, _, code, run_dir, _, cuda_inits = hopper_run
     assert code == 0
     assert cuda_inits == []  # --no-cuda: CUDA was never initialised
     assert (run_dir / "checkpoint.pt").is_file() and (run_dir / "model.pt").is_file()
@@ -386,6 +454,10 @@ def test_a_run_finishes_writes_its_files_and_logs_its_phases(hopper_run):
     assert [step for step, _ in logged["losses/value_loss"]] == [32, 64]
     assert {"time/env", "time/act", "time/values", "time/update"} <= set(logged)
     assert len(logged["eval/episodic_return"]) == 2
+    if algo == "vsop":  # relu(A)'s diagnostic, logged with the losses
+        assert [step for step, _ in logged["charts/mean_advantage"]] == [32, 64]
+        fractions = logged["charts/positive_advantage_fraction"]
+        assert [step for step, _ in fractions] == [32, 64] and all(0 <= f <= 1 for _, f in fractions)
 
 
 def test_load_policy_acts_in_the_action_box(hopper_run):

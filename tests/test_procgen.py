@@ -343,6 +343,35 @@ def test_checkpoints_are_paced_in_steps(name, monkeypatch, tmp_path):
     assert saved == [0, 32, 64, 80]
 
 
+def test_value_bias_from_returns_shifts_once_after_the_first_rollout_and_the_note_comes_once(
+    monkeypatch, tmp_path, capsys
+):
+    """vsop_procgen.py on the fakes, 10 iterations: without --value-bias-from-returns shift_value_bias is never
+    called, with it once, right after the first rollout. With a threshold above 1 (every iteration has few
+    positive advantages), the note comes once, at the 10th iteration (a tenth of the run, at least 10); the
+    fraction and the mean of the advantages are logged every iteration."""
+    use_fake_envs(vsop, monkeypatch)
+    monkeypatch.setattr(vsop, "FEW_POSITIVE", 1.01)
+    rollouts, shifted = [], []  # the rollouts so far of the run; at each shift, how many
+    rollout, shift = vsop.rollout_and_advantages, vsop.shift_value_bias
+    monkeypatch.setattr(vsop, "rollout_and_advantages", lambda *a: rollouts.append(1) or rollout(*a))
+    monkeypatch.setattr(vsop, "shift_value_bias", lambda *a: shifted.append(len(rollouts)) or shift(*a))
+    for flag, expected in ((False, []), (True, [1])):
+        rollouts.clear()
+        folder = tmp_path / f"value_bias_from_returns_{flag}"
+        folder.mkdir()
+        monkeypatch.chdir(folder)
+        assert vsop.main(make_args(vsop, total_timesteps=160, value_bias_from_returns=flag, **SMALL)) == 0
+        assert shifted == expected and len(rollouts) == 10
+        note = vsop.FEW_POSITIVE_NOTE.format(share=1.01, count=10, window=10)
+        assert [line for line in capsys.readouterr().out.splitlines() if line.startswith("note:")] == [note]
+        (run_dir,) = run_dirs(folder)
+        logged = scalars(run_dir)
+        assert [step for step, _ in logged["charts/mean_advantage"]] == list(range(16, 161, 16))
+        fractions = logged["charts/positive_advantage_fraction"]
+        assert [step for step, _ in fractions] == list(range(16, 161, 16)) and all(0 <= f <= 1 for _, f in fractions)
+
+
 # ---------------------------------------------------------------- runs on EnvPool
 
 
@@ -361,7 +390,12 @@ def test_two_iterations_write_every_tag(tmp_path, name):
     expected = {"charts/episodic_return", "charts/episodic_length", "test/episodic_return", "test/episodic_length"}
     expected |= {"charts/SPS", "charts/learning_rate", "losses/value_loss", "losses/policy_loss", "losses/entropy"}
     expected |= {"losses/approx_kl", "losses/explained_variance"}
+    if name == "vsop_procgen":  # relu(A)'s diagnostic
+        expected |= {"charts/positive_advantage_fraction", "charts/mean_advantage"}
     assert expected <= set(tags), sorted(tags)
+    if name == "vsop_procgen":
+        assert [step for step, _ in tags["charts/positive_advantage_fraction"]] == [128, 256]
+        assert all(0 <= fraction <= 1 for _, fraction in tags["charts/positive_advantage_fraction"])
     assert [step for step, _ in tags["charts/SPS"]] == [256]  # from the second iteration
     assert "histograms/advantages" in histogram_tags(run_dir)
     assert all(length > 0 for _, length in tags["test/episodic_length"])

@@ -145,6 +145,32 @@ def test_vsop_gae_values_are_deterministic_by_default_and_posterior_samples_with
         vsop.validate_algorithm_args(dataclasses.replace(args, num_advantage_samples=2))
 
 
+def test_shift_value_bias_makes_the_mean_value_the_mean_discounted_return():
+    """--value-bias-from-returns on a hand-made batch: rewards -1, -2 | -3, the episode ending at step 1, gamma 0.5:
+    the discounted returns (to the end of the episode or of the rollout) are -2, -2, -3, and the critic's output
+    bias moves by their mean -7/3 less the mean value; the values and advantages are computed again as
+    rollout_and_advantages computes them, dropout off (the default), whatever mode the network was left in."""
+    args = make_args(vsop, num_envs=1, num_steps=3, gamma=0.5, gae_lambda=0.9)
+    torch.manual_seed(0)
+    agent = vsop.Agent(15, args)
+    obs = torch.randint(0, 256, (4, 1, 3, 64, 64), dtype=torch.uint8)
+    rewards, dones = np.array([[-1.0], [-2.0], [-3.0]]), np.array([[0.0], [1.0], [0.0]])
+    batch = vsop.Batch(obs[:3], torch.zeros(3, 1, dtype=torch.long), torch.zeros(3, 1), rewards, dones, obs[3])
+
+    def values():
+        with torch.inference_mode(), vsop.fixed_spectral_norm(agent.eval()):
+            return vsop.values_for_gae(batch, lambda x: vsop.posterior_value(agent, x, args))
+
+    batch.values, _ = values()
+    mean_value, bias = batch.values.mean(), agent.critic.bias.item()
+    vsop.shift_value_bias(agent.train(), batch, args)  # in training mode, as the update leaves the network
+    assert batch.values.mean() == pytest.approx(-7 / 3, abs=1e-5)
+    assert agent.critic.bias.item() - bias == pytest.approx(-7 / 3 - mean_value, abs=1e-5)
+    expected_values, next_values = values()
+    np.testing.assert_allclose(batch.values, expected_values, rtol=1e-6)
+    np.testing.assert_allclose(batch.advantages, vsop.gae(rewards, expected_values, next_values, dones, 0.5, 0.9))
+
+
 def test_vsop_update_takes_one_torso_pass_per_minibatch():
     # docs/differences.md, vsop_procgen.py, torso passes: one pass gives log pi, the
     # entropy and V, so the actor's and the critic's losses share one dropout mask (the authors' code: two passes)

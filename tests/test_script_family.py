@@ -50,7 +50,7 @@ SCRIPT_SPECIFIC = {
         "a3c_discrete.py": "hands the training to the asynchronous workers under --num-workers N > 1",
         **{
             f"vsop_{family}.py": "relu(A)'s diagnostic (few positive advantages) and --value-bias-from-returns"
-            for family in ("continuous", "discrete")
+            for family in ("continuous", "discrete", "envpool", "procgen")
         },
     },
 }

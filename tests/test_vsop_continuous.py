@@ -484,19 +484,19 @@ def test_value_bias_from_returns_moves_the_values_to_the_discounted_returns_and_
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "flags, note",
+    "flags, window",
     [
-        (["--env-id", "tests.envs:NegativeReward-v0"], (10, 12)),
-        (["--env-id", "tests.envs:NegativeReward-v0", "--num-steps", "64", "--total-timesteps", "12800"], (20, 200)),
+        (["--env-id", "tests.envs:NegativeReward-v0"], 10),
+        (["--env-id", "tests.envs:NegativeReward-v0", "--num-steps", "64", "--total-timesteps", "12800"], 20),
         (["--env-id", "tests.envs:NegativeReward-v0", "--value-bias-from-returns", "--gae-lambda", "0.95"], None),
         (["--env-id", "InvertedPendulum-v4"], None),
     ],
     ids=["every return negative", "a tenth of a longer run", "the remedy", "InvertedPendulum-v4"],
 )
-def test_few_positive_advantages_for_a_tenth_of_the_run_print_one_note(tmp_path, flags, note):
+def test_few_positive_advantages_for_a_tenth_of_the_run_print_one_note(tmp_path, flags, window):
     """Reward -1 at every step: the critic starts above every return and nearly no advantage is positive; once
-    that has lasted a tenth of the run (at least 10 iterations), one note says so. The remedy, and a task whose
-    returns are positive, stay silent."""
+    that has held in 9 of 10 of the last tenth of the run's iterations (at least 10), one note says so. The
+    remedy, and a task whose returns are positive, stay silent."""
     short = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--total-timesteps", "3072"]
     result = run_script("vsop_continuous", *short, *flags, "--no-compile", "--no-cuda", "--no-progress", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -507,13 +507,13 @@ def test_few_positive_advantages_for_a_tenth_of_the_run_print_one_note(tmp_path,
     assert len(fractions) == len(mean_advantages) == len(logged["charts/learning_rate"])
     assert all(0 <= f <= 1 for f in fractions)
     notes = [line for line in result.stdout.splitlines() if line.startswith("note: ")]
-    if note is None:
+    if window is None:
         assert notes == [] and max(fractions) >= vsop.FEW_POSITIVE
         return
-    count, total = note
-    assert notes == [vsop.FEW_POSITIVE_NOTE.format(share=vsop.FEW_POSITIVE, count=count, total=total)]
-    assert "fewer than 15% of the advantages were positive in each of the last" in notes[0]
-    assert max(fractions[:count]) < vsop.FEW_POSITIVE and max(mean_advantages[:count]) < 0
+    # the first window of iterations: nearly no advantage positive, their mean below 0
+    assert max(fractions[:window]) < vsop.FEW_POSITIVE and max(mean_advantages[:window]) < 0
+    assert notes == [vsop.FEW_POSITIVE_NOTE.format(share=vsop.FEW_POSITIVE, count=window, window=window)]
+    assert f"fewer than 15% of the advantages were positive in {window} of the last {window} iterations" in notes[0]
 
 
 def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards(tmp_path):
