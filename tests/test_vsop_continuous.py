@@ -151,6 +151,9 @@ def test_negative_returns_preset_is_the_defaults_with_the_remedy():
     path = vsop.Path(vsop.__file__).parent / "configs" / "mujoco" / "vsop_negative_returns.toml"
     assert preset(vsop, path) == {"value_bias_from_returns": True, "gae_lambda": 0.95}
     assert not vsop.Args().value_bias_from_returns  # off by default: the paper's VSOP
+    # benchmark/negative_returns.sh's ablation: the preset's lambda alone
+    ablation = vsop.Path(vsop.__file__).parent / "benchmark" / "configs" / "vsop_gae_lambda_095.toml"
+    assert preset(vsop, ablation) == {"gae_lambda": 0.95}
 
 
 def test_ablation_configs_are_table_2_columns():

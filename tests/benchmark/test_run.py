@@ -626,8 +626,8 @@ def test_negative_returns_grid_runs_every_method_on_every_task_seed_by_seed(tmp_
         (c.split("--env-id ")[1].split()[0], c.split("--seed ")[1].split()[0], c.split("--exp-name ")[1].split()[0])
         for c in commands
     ]
-    methods = ["vsop_continuous", "vsop_negative_returns", "ppo_continuous"]
-    assert runs[:4] == [("Pusher-v5", "1", m) for m in methods] + [("Reacher-v4", "1", "vsop_continuous")]
+    methods = ["vsop_continuous", "vsop_negative_returns", "vsop_gae_lambda_095", "ppo_continuous"]
+    assert runs[:5] == [("Pusher-v5", "1", m) for m in methods] + [("Reacher-v4", "1", "vsop_continuous")]
     steps = {env: c.split("--total-timesteps ")[1].split()[0] for (env, _, _), c in zip(runs, commands)}
     assert steps == {
         "Pusher-v5": "1000000",
@@ -639,8 +639,9 @@ def test_negative_returns_grid_runs_every_method_on_every_task_seed_by_seed(tmp_
         [(env, seed, m) for env in steps if env != "Hopper-v4" for seed in "123" for m in methods]
         + [("Hopper-v4", seed, m) for seed in "12" for m in methods[:2]]
     )
-    remedy = [c for c in commands if "--exp-name vsop_negative_returns " in c]
-    assert all("--config " in c and c.split("--config ")[1].startswith(str(ROOT / "configs")) for c in remedy)
+    for exp, folder in (("vsop_negative_returns", "configs/mujoco"), ("vsop_gae_lambda_095", "benchmark/configs")):
+        configs = {c.split("--config ")[1].split()[0] for c in commands if f"--exp-name {exp} " in c}
+        assert configs == {str(ROOT / folder / f"{exp}.toml")}
 
 
 @pytest.mark.slow
