@@ -58,8 +58,8 @@ MUTATIONS = [
     Mutation(
         "vsop_procgen.py",
         "values in the other mode",
-        "agent.train(args.posterior_values)",
-        "agent.train(not args.posterior_values)",
+        "        agent.train(args.posterior_values)",  # in rollout_and_advantages, not shift_value_bias
+        "        agent.train(not args.posterior_values)",
         PROCGEN_ALGORITHM,
     ),
     Mutation(
@@ -132,10 +132,30 @@ MUTATIONS = [
     Mutation(
         "vsop_continuous.py",
         "values in the other mode",
-        "        batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))",
-        "        agent.eval()\n"
-        "        batch.values, next_values = values_for_gae(batch, lambda obs: posterior_value(agent, obs, args))",
+        "on_episode)\n        batch.values, next_values = values_for_gae(",  # rollout_and_advantages'
+        "on_episode)\n        agent.eval()\n        batch.values, next_values = values_for_gae(",
         equivalence("vsop_continuous.py"),
+    ),
+    Mutation(
+        "vsop_continuous.py",
+        "value bias shifted the wrong way",
+        "agent.critic[-1].bias += float(discounted_returns.mean() - batch.values.mean())",
+        "agent.critic[-1].bias -= float(discounted_returns.mean() - batch.values.mean())",
+        ("tests/test_vsop_continuous.py", "-k", "value_bias or few_positive"),
+    ),
+    Mutation(
+        "vsop_continuous.py",
+        "value bias from lambda-returns",
+        "discounted_returns = gae(batch.rewards, zeros, zeros, batch.dones, args.gamma, 1.0)",
+        "discounted_returns = gae(batch.rewards, zeros, zeros, batch.dones, args.gamma, args.gae_lambda)",
+        ("tests/test_vsop_continuous.py", "-k", "value_bias or few_positive"),
+    ),
+    Mutation(
+        "vsop_continuous.py",
+        "few-positive note on a streak of 1",
+        "sum(few_positive) >= 0.9 * len(few_positive)",
+        "sum(few_positive) >= 1",
+        ("tests/test_vsop_continuous.py", "-k", "few_positive or 9_in_10"),
     ),
     # ppo_continuous.py
     Mutation(

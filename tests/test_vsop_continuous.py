@@ -12,7 +12,7 @@ import torch
 from torch.nn.utils.parametrizations import spectral_norm
 
 import tests.envs  # noqa: F401  (registers the test envs)
-from tests.harness import load_script, preset, run_dirs, run_script, scalars
+from tests.harness import load_script, preset, run_dirs, run_in_process, run_script, scalars
 
 vsop = load_script("vsop_continuous")
 
@@ -517,6 +517,49 @@ def test_few_positive_advantages_for_a_tenth_of_the_run_print_one_note(tmp_path,
     assert max(fractions[:window]) < vsop.FEW_POSITIVE and max(mean_advantages[:window]) < 0
     assert notes == [vsop.FEW_POSITIVE_NOTE.format(share=vsop.FEW_POSITIVE, count=window, window=window)]
     assert f"fewer than 15% of the advantages were positive in {window} of the last {window} iterations" in notes[0]
+
+
+@pytest.mark.parametrize(
+    "pattern, note",
+    [
+        ([True] * 9 + [False] + [True] * 10, (9, 10)),  # the first full window: 9 of its 10 iterations
+        ([True, False] * 10, None),  # half of every window
+        ([True] * 8 + [False] * 2 + [True] * 10, (9, 19)),  # 9 of 10 again at the 19th
+    ],
+    ids=["9 in 10", "every other", "later"],
+)
+def test_the_note_needs_9_in_10_of_a_full_window_of_iterations(tmp_path, monkeypatch, capsys, pattern, note):
+    """20 iterations, a window of 10: iterations whose advantages are all negative (True) or all positive."""
+    few = iter(pattern)
+    rollout = vsop.rollout_and_advantages
+
+    def hand_made(*args):
+        batch, next_obs = rollout(*args)
+        batch.advantages = np.full_like(batch.advantages, -1.0 if next(few) else 1.0)
+        return batch, next_obs
+
+    monkeypatch.setattr(vsop, "rollout_and_advantages", hand_made)
+    flags = [
+        "--env-id",
+        "tests.envs:Counting-v0",
+        "--num-steps",
+        "16",
+        "--num-minibatches",
+        "2",
+        "--update-epochs",
+        "1",
+    ]
+    flags += ["--total-timesteps", "320", "--log-every", "16", "--no-compile", "--no-cuda", "--no-progress"]
+    assert run_in_process(vsop, flags, tmp_path) == 0
+    lines = capsys.readouterr().out.splitlines()
+    notes = [i for i, line in enumerate(lines) if line.startswith("note: ")]
+    if note is None:
+        assert notes == []
+        return
+    count, at = note
+    (i,) = notes
+    assert lines[i] == vsop.FEW_POSITIVE_NOTE.format(share=vsop.FEW_POSITIVE, count=count, window=10)
+    assert lines[i + 1].startswith(f"iteration {at}/20,")  # printed before that iteration's progress line
 
 
 def test_evaluate_freezes_observation_statistics_and_keeps_raw_rewards(tmp_path):
