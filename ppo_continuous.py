@@ -505,9 +505,8 @@ PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", 
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Command-line flags over a --config file over the arguments of a resumed run over the defaults. The file's
-    keys become flags before the user's own, so that tyro checks them; a new run takes the file's name as its exp
-    name; --eval-only defaults to 10 episodes."""
+    """Flags over a --config file (its keys become flags before the user's, so that tyro checks them; its name is a
+    new run's exp name) over a resumed run's arguments over the defaults; --eval-only defaults to 10 episodes."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
     defaults = Args()
@@ -520,12 +519,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
-    if not preset and defaults == Args():
-        return args
     try:
         return tyro.cli(Args, args=preset + argv, default=defaults)
     except SystemExit as e:
-        if e.code:
+        if e.code and preset:
             print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
         raise
 
@@ -553,15 +550,11 @@ def validate_args(args: Args) -> None:
     require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
     require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     require(args, "checkpoint_every eval_episodes", lambda v: v >= 0, "must not be negative")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise UsageError(
-            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
-        )
-    if args.total_timesteps < batch_size:
-        raise UsageError(
-            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
-        )
+    batch = args.num_envs * args.num_steps
+    if batch % args.num_minibatches:
+        raise UsageError(f"num_envs * num_steps = {batch} is not divisible by --num-minibatches {args.num_minibatches}")
+    if args.total_timesteps < batch:
+        raise UsageError(f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps)")
     if args.eval_only and args.resume is None:
         raise UsageError("--eval-only needs --resume PATH (a checkpoint, a model.pt or their run folder)")
     if args.eval_only and not args.eval_episodes:
@@ -627,8 +620,7 @@ def make_envs(args: Args, num_envs: int, video_dir: str | None = None, evaluatio
 
 
 def env_spaces(env_id: str) -> tuple[gym.Space, gym.Space]:
-    """The observation and action spaces of env_id, read from an env made for it and closed; an id that cannot be
-    made (unknown, or a package missing) is a UsageError with Gymnasium's own message."""
+    """The spaces of env_id, from an env made and closed; one that cannot be made is a UsageError: Gymnasium's words."""
     quiet_library_notices()
     try:
         probe = gym.make(env_id)
@@ -656,12 +648,8 @@ def quiet_library_notices() -> None:
 
 def env_statistics(envs: gym.vector.VectorEnv, args: Args) -> dict:
     """The running normalisation statistics of every env."""
-    stats = {}
-    if args.norm_obs:
-        stats["obs_rms"] = list(envs.get_attr("obs_rms"))
-    if args.norm_reward:
-        stats["return_rms"] = list(envs.get_attr("return_rms"))
-    return stats
+    normalised = {"obs_rms": args.norm_obs, "return_rms": args.norm_reward}
+    return {name: list(envs.get_attr(name)) for name, on in normalised.items() if on}
 
 
 def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
@@ -670,8 +658,7 @@ def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
 
 
 def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: Args, step: int, iteration: int = 0):
-    """Write atomically: a run killed while saving keeps its previous checkpoint. env_stats: the normalisation
-    statistics of every env (env_statistics). With optimizer=None, a model.pt: the policy alone, to evaluate."""
+    """Write atomically, so that a run killed while saving keeps its last checkpoint; optimizer=None: a model.pt."""
     state = {
         "version": CHECKPOINT_VERSION,
         "algorithm": ALGORITHM,
@@ -708,8 +695,7 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: gym.vector.Ve
 
 
 def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; one that does not fit (edited code, another env) is a UsageError with torch's
-    lines, which name the parameters and their shapes."""
+    """The saved network into agent; one that does not fit is a UsageError naming the parameters, as torch does."""
     try:
         agent.load_state_dict(state["agent"])
     except RuntimeError as e:
@@ -825,16 +811,15 @@ def compile_gradient(args: Args):
     # dropout masks from torch's generator on CUDA too, as on the CPU: a seed gives the same results with --compile
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
-    compiled, tried = torch.compile(loss_and_gradient, dynamic=False), False
+    compiled = torch.compile(loss_and_gradient, dynamic=False)
 
     def gradient_fn(*inputs, **kwargs):
-        nonlocal compiled, tried
-        if tried:
-            return compiled(*inputs, **kwargs)
-        tried = True
+        nonlocal compiled
         try:
             return compiled(*inputs, **kwargs)
         except Exception as e:
+            if compiled is loss_and_gradient:  # an error of the step itself, not of compilation
+                raise
             why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
             print(f"warning: torch.compile failed ({why}); running uncompiled (or pass --no-compile)", file=sys.stderr)
             compiled = loss_and_gradient
@@ -875,8 +860,7 @@ class Policy:
 
 
 def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a run, from its model.pt, its checkpoint.pt or its folder (a file of another algorithm, or
-    of a network that does not fit, is refused with the error of the command line, as a UsageError)."""
+    """The policy of a run, from its model.pt, checkpoint.pt or folder; refused as on the command line (UsageError)."""
     _, state = load_checkpoint(path)
     known = {f.name for f in dataclasses.fields(Args)}
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
@@ -887,8 +871,7 @@ def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
 
 
 def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> list[float]:
-    """Returns of eval_episodes deterministic episodes of policy, on an env of raw observations (the policy
-    normalises them), logged to run_dir at global_step and summed up in a line."""
+    """Returns of eval_episodes deterministic episodes (raw observations: the policy normalises them), logged."""
     video_dir = new_video_dir(run_dir.name, "eval", global_step) if args.capture_video else None
     envs = make_envs(dataclasses.replace(args, async_envs=False, norm_obs=False), 1, video_dir, evaluation=True)
     returns = []
@@ -912,8 +895,7 @@ def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> lis
 
 
 class Run:
-    """A training run's bookkeeping, so that main holds only the algorithm's loop: its folder, the checkpoint
-    it resumes, the seeds and device, its checkpoints, signals, progress and its end."""
+    """A run's folder, checkpoints, seeds, device, signals and progress, so that main holds only the algorithm."""
 
     def __init__(self, args: Args):
         validate_args(args)
@@ -945,16 +927,11 @@ class Run:
                 self.train_video_dir = new_video_dir(self.dir.name, "train", self.global_step)
 
     def start(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: gym.vector.VectorEnv, compiled: bool):
-        """Take over what the run trains, restored from --resume's checkpoint; the summary line, the learning rate,
-        wandb, signals, progress, a first checkpoint. Returns the TensorBoard writer; None if there is nothing to
-        train: --eval-only has evaluated, or the run had already finished."""
+        """Restore --resume's checkpoint; the summary line, learning rate, wandb, signals, progress, a first checkpoint.
+        Returns the TensorBoard writer; None if there is nothing to train (--eval-only, or a finished run)."""
         self.agent, self.optimizer, self.envs, args, checkpoint = agent, optimizer, envs, self.args, self.checkpoint
         if checkpoint is not None:
-            try:
-                restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
-            except UsageError:
-                envs.close()
-                raise
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
             if args.eval_only or self.iteration >= self.num_iterations:
                 envs.close()
                 if args.eval_only:

@@ -554,12 +554,10 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
-    if not preset and defaults == Args():
-        return args
     try:
         return tyro.cli(Args, args=preset + argv, default=defaults)
     except SystemExit as e:
-        if e.code:
+        if e.code and preset:
             print(f"(the flags before yours are those of {args.config}: {' '.join(preset)})", file=sys.stderr)
         raise
 
@@ -594,15 +592,11 @@ def validate_args(args: Args) -> None:
     require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
     require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     require(args, "num_levels start_level checkpoint_every", lambda v: v >= 0, "must not be negative")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches:
-        raise UsageError(
-            f"num_envs * num_steps = {batch_size} is not divisible by --num-minibatches {args.num_minibatches}"
-        )
-    if args.total_timesteps < batch_size:
-        raise UsageError(
-            f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps = {batch_size})"
-        )
+    batch = args.num_envs * args.num_steps
+    if batch % args.num_minibatches:
+        raise UsageError(f"num_envs * num_steps = {batch} is not divisible by --num-minibatches {args.num_minibatches}")
+    if args.total_timesteps < batch:
+        raise UsageError(f"--total-timesteps {args.total_timesteps} is smaller than one batch (num_envs * num_steps)")
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
@@ -963,16 +957,15 @@ def compile_gradient(args: Args):
     # keeps torch's, as on the CPU, so that a seed gives the same results with and without --compile
     torch._inductor.config.fallback_random = True
     torch._dynamo.config.trace_autograd_ops = True  # trace loss.backward() into the graph
-    compiled, tried = torch.compile(loss_and_gradient, dynamic=False), False
+    compiled = torch.compile(loss_and_gradient, dynamic=False)
 
     def gradient_fn(*inputs, **kwargs):
-        nonlocal compiled, tried
-        if tried:
-            return compiled(*inputs, **kwargs)
-        tried = True
+        nonlocal compiled
         try:
             return compiled(*inputs, **kwargs)
         except Exception as e:
+            if compiled is loss_and_gradient:  # an error of the step itself, not of compilation
+                raise
             why = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
             print(f"warning: torch.compile failed ({why}); running uncompiled (or pass --no-compile)", file=sys.stderr)
             compiled = loss_and_gradient
