@@ -642,8 +642,7 @@ def main(args: Args) -> int:
 
 
 # ==================================================================================================
-# Plumbing: configuration, environments, checkpoints, signals, progress, evaluation. The same in every
-# script of the family (in the project this file comes from, tests/test_script_family.py keeps it so).
+# Plumbing: configuration, envs, checkpoints, signals, progress, evaluation; the same in every script of the family.
 # ==================================================================================================
 
 
@@ -657,22 +656,18 @@ class Diverged(Exception):
 
 EXIT_STOPPED = 75  # a signal stopped the run, its checkpoint written (sysexits' EX_TEMPFAIL): resume it
 CHECKPOINT_VERSION = 1  # of the dict save_checkpoint writes
-# settings of this invocation, never taken over from the run being resumed
-PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes")
+PER_INVOCATION = ("config", "resume", "eval_only", "eval_episodes", "progress", "print_episodes")  # never resumed
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
-    """Flags over a --config file (its keys become flags before the user's, so that tyro checks them; its name is a
-    new run's exp name) over a resumed run's arguments over the defaults; --eval-only defaults to 10 episodes."""
+    """Flags over --config's (as flags before the user's: tyro checks them) over a resumed run's over the defaults."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
-    defaults = Args()
+    defaults = dataclasses.replace(Args(), eval_episodes=10) if args.eval_only else Args()
     if args.resume is not None:
         saved = load_checkpoint(args.resume)[1]["args"]
         known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
         defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    if args.eval_only:
-        defaults = dataclasses.replace(defaults, eval_episodes=10)
     if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
@@ -704,10 +699,15 @@ def validate_args(args: Args) -> None:
     """Reject settings that cannot train, before anything is built; the env id first."""
     if args.env_id not in MUJOCO_TASKS:
         raise UsageError(f"{args.env_id!r} is not one of EnvPool's MuJoCo tasks: {', '.join(MUJOCO_TASKS)}")
-    positive = "total_timesteps num_envs num_steps num_minibatches update_epochs width log_every"
-    require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
-    require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
-    require(args, "checkpoint_every eval_episodes torch_threads env_threads", lambda v: v >= 0, "must not be negative")
+    positive = "total_timesteps num_envs num_steps num_minibatches update_epochs width log_every learning_rate"
+    for names, ok, what in [
+        (positive + " max_grad_norm adam_eps", lambda v: v > 0, "must be positive"),
+        ("gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+        ("checkpoint_every eval_episodes torch_threads env_threads", lambda v: v >= 0, "must not be negative"),
+    ]:
+        for name in names.split():  # the first field whose value is not ok
+            if not ok(getattr(args, name)):
+                raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
     batch = args.num_envs * args.num_steps
     if batch % args.num_minibatches:
         raise UsageError(f"--num-minibatches {args.num_minibatches} does not divide num_envs * num_steps = {batch}")
@@ -720,13 +720,6 @@ def validate_args(args: Args) -> None:
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb")
     validate_algorithm_args(args)
-
-
-def require(args: Args, names: str, ok, what: str) -> None:
-    """The error of the first of the fields `names` (space-separated) whose value is not ok: --name {what}, got v."""
-    for name in names.split():
-        if not ok(getattr(args, name)):
-            raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
 
 
 # EnvPool's Gymnasium MuJoCo tasks, the versions of the paper's MuJoCo experiments
@@ -788,11 +781,10 @@ class EnvPoolVector:
     def reset(self) -> torch.Tensor:
         obs, _ = self.env.reset()
         self.obs = self.normalize(obs)
-        E = self.num_envs
-        self.resetting = torch.zeros(E, dtype=torch.bool, device=self.device)
-        self.episode_return = torch.zeros(E, dtype=torch.float64, device=self.device)
-        self.episode_length = torch.zeros(E, dtype=torch.long, device=self.device)
-        self.discounted_return = torch.zeros(E, dtype=torch.float64, device=self.device)
+        self.resetting = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        self.episode_return = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device)
+        self.episode_length = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self.discounted_return = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device)
         return self.obs
 
     def normalize(self, obs: np.ndarray) -> torch.Tensor:
@@ -809,14 +801,11 @@ class EnvPoolVector:
         obs, reward, terminated, truncated, info = self.env.step(actions, env_ids)
         ids = torch.as_tensor(info["env_id"], dtype=torch.long, device=self.device)  # the order EnvPool answers in
         self.obs = self.obs.index_put((ids,), self.normalize(obs))
-        valid = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device).index_fill_(0, ids, True)
-        valid &= ~self.resetting
+        valid = torch.zeros_like(self.resetting).index_fill_(0, ids, True) & ~self.resetting
         ended = torch.as_tensor(np.logical_or(terminated, truncated), device=self.device)
         done = torch.zeros_like(valid).index_put_((ids,), ended) & valid
-        reward = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device).index_put_(
-            (ids,), torch.as_tensor(reward, dtype=torch.float64, device=self.device)
-        )
-        reward = reward * valid
+        raw = torch.as_tensor(reward, dtype=torch.float64, device=self.device)
+        reward = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device).index_put_((ids,), raw) * valid
         self.episode_return += reward
         self.episode_length += valid
         episodes = list(zip(self.episode_return[done].tolist(), self.episode_length[done].tolist()))
@@ -834,14 +823,13 @@ class EnvPoolVector:
         self.env.close()
 
 
-def make_pool(env_id: str, num_envs: int, seed: int, num_threads: int):
+def make_pool(env_id: str, num_envs: int, seed: int, threads: int):
     """EnvPool's vector env of num_envs envs of the task, env i seeded with seed + i."""
     try:
         import envpool
     except ModuleNotFoundError:
         raise UsageError("these scripts need EnvPool: pip install envpool") from None
-    threads = min(num_threads, num_envs)
-    return envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, seed=seed, num_threads=threads)
+    return envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, seed=seed, num_threads=min(threads, num_envs))
 
 
 def cores() -> int:
@@ -849,14 +837,10 @@ def cores() -> int:
     return len(os.sched_getaffinity(0))  # EnvPool runs on Linux only
 
 
-def env_threads(args: Args) -> int:
-    """--env-threads, or one per core: the rollout alternates between the envs' step and the forward pass."""
-    return args.env_threads or cores()
-
-
 def make_envs(args: Args, device: torch.device, seed: int) -> EnvPoolVector:
-    """The training envs: num_envs envs of the task, env i seeded with seed + i."""
-    return EnvPoolVector(make_pool(args.env_id, args.num_envs, seed, env_threads(args)), args.num_envs, args, device)
+    """The training envs, env i seeded with seed + i, on --env-threads threads or one per core (as torch's threads)."""
+    pool = make_pool(args.env_id, args.num_envs, seed, args.env_threads or cores())
+    return EnvPoolVector(pool, args.num_envs, args, device)
 
 
 def task_spaces(env_id: str):
@@ -867,23 +851,17 @@ def task_spaces(env_id: str):
     return spec.observation_space, spec.action_space
 
 
-def env_statistics(envs: EnvPoolVector, args: Args) -> dict:
-    """The running normalisation statistics (over all envs), on the CPU."""
-    normalised = {"obs_rms": args.norm_obs, "return_rms": args.norm_reward}
-    return {name: getattr(envs, name).state() for name, on in normalised.items() if on}
-
-
-def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: Args, step: int, iteration: int = 0):
-    """Write atomically: a run killed while saving keeps its previous checkpoint; Diverged if a parameter is not
-    finite, so that every checkpoint holds finite ones. With optimizer=None, a model.pt: the policy alone."""
+def save_checkpoint(path: Path, agent: Agent, optimizer, envs: EnvPoolVector, args: Args, step: int, iteration=0):
+    """Write atomically (a kill keeps the last file), Diverged on a non-finite parameter; optimizer=None: a model.pt."""
     if not all(torch.isfinite(p).all() for p in agent.parameters()):
         raise Diverged(f"non-finite parameters at iteration {iteration}")
+    normalised = {"obs_rms": args.norm_obs, "return_rms": args.norm_reward}  # their running statistics, on the CPU
     state = {
         "version": CHECKPOINT_VERSION,
         "algorithm": ALGORITHM,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
-        "env_statistics": env_stats,
+        "env_statistics": {name: getattr(envs, name).state() for name, on in normalised.items() if on},
         "global_step": step,
     }
     if optimizer is not None:
@@ -896,11 +874,14 @@ def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: 
     os.replace(tmp, path)
 
 
-def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: EnvPoolVector, path: str) -> None:
-    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
-    load_network(agent, state, path)
-    for name, stats in state["env_statistics"].items():
-        getattr(envs, name).load_state(stats)
+def restore_checkpoint(state: dict, agent: Agent, optimizer, path: str) -> None:
+    """The network of what save_checkpoint wrote and, unless optimizer=None (a model.pt has none), the optimiser and RNG
+    states; a network that does not fit is a UsageError with torch's lines, naming each parameter and its shapes."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except RuntimeError as e:
+        details = "; ".join(line.strip().rstrip(".") for line in str(e).splitlines()[1:] if line.strip())
+        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
     if optimizer is not None:
         optimizer.load_state_dict(state["optimizer"])
         random.setstate(state["rng"]["python"])
@@ -912,16 +893,6 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: EnvPoolVector
             else:  # saved on the CPU: a seed drawn from its CPU state (the run's seed would replay its first numbers)
                 cpu = torch.Generator().set_state(state["rng"]["torch"])
                 torch.cuda.manual_seed(int(torch.randint(2**63 - 1, (), generator=cpu)))
-
-
-def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; one that does not fit (edited code, another task) is a UsageError with torch's
-    lines, which name each parameter and its shapes."""
-    try:
-        agent.load_state_dict(state["agent"])
-    except RuntimeError as e:
-        details = "; ".join(line.strip().rstrip(".") for line in str(e).splitlines()[1:] if line.strip())
-        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -943,41 +914,9 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
-def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
-    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): logs and
-    checkpoints are paced in steps, whatever the number of steps an iteration takes."""
-    return every > 0 and global_step // every > (global_step - steps) // every
-
-
-def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
-    """One line before training: what runs, where its logs go, and how."""
-    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
-    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
-    batch_size = args.num_envs * args.num_steps
-    iterations = args.total_timesteps // batch_size
-    steps = f"{iterations * batch_size:,} steps"
-    if iterations * batch_size != args.total_timesteps:
-        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
-    print(
-        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
-        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
-        f"compile {'on' if compiled else 'off'}",
-        flush=True,
-    )
-    if checkpoint is not None:
-        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
-
-
-def explained_variance(batch: Batch) -> float:
-    """1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)."""
-    var_returns = float(batch.returns.var(unbiased=False))
-    return math.nan if var_returns == 0 else 1 - float((batch.returns - batch.values).var(unbiased=False)) / var_returns
-
-
 def compile_gradient(args: Args):
-    """loss_and_gradient in one graph, unless --no-compile (the optimiser's step stays out: it breaks a graph). If the
-    first call fails (torch.compile needs a C++ compiler; on CUDA, a C compiler and Python's headers), a warning,
-    and loss_and_gradient uncompiled from then on."""
+    """loss_and_gradient in one graph unless --no-compile (the optimiser's step breaks a graph); a failing first call
+    (torch.compile needs a C++ compiler; on CUDA, a C compiler and Python's headers) warns once, then runs eager."""
     if not args.compile:
         return loss_and_gradient
     import torch._inductor.config
@@ -1005,8 +944,7 @@ def compile_gradient(args: Args):
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
-    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU."""
+    """Diverged on the first non-finite loss or gradient norm of the minibatches: one check (a sync) per update."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])
@@ -1014,13 +952,12 @@ def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], ite
 
 
 class Policy:
-    """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
-    batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
-    frozen, no dropout; deterministic=True takes the Gaussian mean, False samples around it; clipped actions."""
+    """A trained policy (load_policy reads one): numpy observations in (one, or a batch), clipped numpy actions out, as
+    the evaluation acts: obs_rms frozen, no dropout; deterministic=True takes the Gaussian mean, False samples one."""
 
-    def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
+    def __init__(self, agent: Agent, args: Args, obs_rms: dict | None, device: torch.device):
         self.agent, self.device = agent.eval(), device
-        self.obs_rms = env_stats["obs_rms"] if args.norm_obs else None
+        self.obs_rms = obs_rms if args.norm_obs else None
         self.action_space = task_spaces(args.env_id)[1]
 
     def __call__(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -1042,13 +979,12 @@ def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
     obs_space, action_space = task_spaces(args.env_id)
     agent = Agent(obs_space.shape[0], action_space.shape[0], args).to(device)
-    load_network(agent, state, path)
-    return Policy(agent, args, state["env_statistics"], torch.device(device))
+    restore_checkpoint(state, agent, None, path)
+    return Policy(agent, args, state["env_statistics"].get("obs_rms"), torch.device(device))
 
 
-def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> list[float]:
-    """Returns of eval_episodes deterministic episodes of policy, the first of each of eval_episodes envs stepped
-    together, on raw observations (the policy normalises them), logged to run_dir at global_step and summed up."""
+def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> None:
+    """The returns of the first episode of each of eval_episodes envs, on raw observations, logged and summed up."""
     env = make_pool(args.env_id, args.eval_episodes, args.seed + 10_000, args.env_threads or 1)
     returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, dtype=bool)
     obs, _ = env.reset()
@@ -1057,7 +993,6 @@ def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> lis
         returns += np.where(running, reward, 0.0)
         running &= ~(terminated | truncated)
     env.close()
-    returns = returns.tolist()
     # every episode at the global step of the evaluated policy: a later resume's purge step keeps them all
     with SummaryWriter(str(run_dir)) as writer:
         for episodic_return in returns:
@@ -1066,7 +1001,6 @@ def evaluate(policy: Policy, args: Args, run_dir: Path, global_step: int) -> lis
         f"eval: mean episodic_return={np.mean(returns):.2f} over {len(returns)} episodes "
         f"(min {np.min(returns):.2f}, max {np.max(returns):.2f})"
     )
-    return returns
 
 
 class Run:
@@ -1100,25 +1034,34 @@ class Run:
         self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
     def start(self, agent: Agent, optimizer: torch.optim.Optimizer, envs: EnvPoolVector, compiled: bool) -> bool:
-        """Restore --resume's checkpoint, then start the logs, signals, progress and a new run's first checkpoint;
-        False if there is nothing to train: --eval-only has evaluated, or the run had already finished."""
+        """Restore --resume's checkpoint; the summary line, logs, signals, progress; False if nothing is to train."""
         self.agent, self.optimizer, self.envs, args, checkpoint = agent, optimizer, envs, self.args, self.checkpoint
+        batch, n = self.batch_size, self.num_iterations
         if checkpoint is not None:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
-            if args.eval_only or self.iteration >= self.num_iterations:
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, args.resume)
+            for name, stats in checkpoint["env_statistics"].items():
+                getattr(envs, name).load_state(stats)
+            if args.eval_only or self.iteration >= n:
                 envs.close()
                 if args.eval_only:
-                    policy = Policy(agent, args, checkpoint["env_statistics"], self.device)
-                    evaluate(policy, args, self.dir, self.global_step)
+                    evaluate(Policy(agent, args, envs.obs_rms.state(), self.device), args, self.dir, self.global_step)
                 else:
                     print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
                 return False
-        print_summary(args, self.dir, self.device, compiled, checkpoint)
+        config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+        steps = f"{n * batch:,} steps"  # whole iterations, as many as the budget holds
+        if n * batch != args.total_timesteps:
+            steps += f" ({n:,} whole iterations of {batch:,}; --total-timesteps {args.total_timesteps:,})"
+        print(
+            f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | config {config or 'none'} | "
+            f"run folder {self.dir} | device {self.device.type} | compile {'on' if compiled else 'off'}",
+            flush=True,
+        )
+        if checkpoint is not None:
+            print(f"resuming {self.dir} at global_step={self.global_step}; episodes restart from a fresh reset")
         # the learning rate under --anneal-lr: linear, reaching 0 just after the last iteration; a resumed run continues
         # the line from its last learning rate (a larger --total-timesteps stretches the rest)
-        first, lr, n = 1, args.learning_rate, self.num_iterations
-        if checkpoint is not None and self.iteration > 0:
-            first, lr = self.iteration, optimizer.param_groups[0]["lr"]
+        first, lr = (self.iteration, optimizer.param_groups[0]["lr"]) if self.iteration > 0 else (1, args.learning_rate)
         self.lr_at = lambda iteration: lr * (n + 1 - iteration) / (n + 1 - first)
         if args.track:
             import wandb
@@ -1139,25 +1082,24 @@ class Run:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self.on_signal)
         self.returns = collections.deque(maxlen=20)  # of the last episodes, for the progress
-        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration
-        total = self.num_iterations * self.batch_size
+        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration, which compiles
+        total = n * batch
         self.bar = tqdm(total=total, initial=self.global_step, unit="step", file=sys.stdout, disable=not args.progress)
         self.print = self.bar.write if args.progress else lambda message: print(message, flush=True)
         if checkpoint is None:
             table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
-                self.save_checkpoint()
+                save_checkpoint(self.checkpoint_path, agent, optimizer, envs, args, 0)
         return True
 
     def on_signal(self, signum, frame):
-        """SIGINT or SIGTERM: stop at the end of the iteration; a second signal a second or more later stops at once
-        (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
+        """SIGINT or SIGTERM: stop at the end of the iteration; a second signal a second or more later stops at once."""
         if self.stop_requested_at is None:
             self.stop_requested_at = time.monotonic()
             name = signal.Signals(signum).name
             print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
-        elif time.monotonic() - self.stop_requested_at > 1.0:
+        elif time.monotonic() - self.stop_requested_at > 1.0:  # sooner: the first again, as `uv run` forwards it
             path = self.checkpoint_path
             kept = "no checkpoint had been written yet: there is nothing to resume"
             raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
@@ -1172,13 +1114,11 @@ class Run:
         self.returns.append(episodic_return)
 
     def log_now(self, iteration: int) -> bool:
-        """Whether the iteration just done logs and shows the progress: every log_every steps (logs would cost more
-        than A3C's 5-step iterations themselves), at the end and when a signal stops the run. The SPS counts from
-        the end of this invocation's first iteration, which includes torch.compile's compilation."""
+        """Whether the iteration just done logs and shows the progress: every log_every steps, at the end, on a stop."""
         self.iteration, last, step = iteration, iteration == self.num_iterations, self.global_step
         self.stopping = self.stop_requested_at is not None and not last
         self.sps_start = self.sps_start or (time.time(), step)
-        if not (self.stopping or last or crossed_multiple(self.args.log_every, step, self.batch_size)):
+        if not (self.stopping or last or self.crossed(self.args.log_every)):
             return False
         elapsed, steps = time.time() - self.sps_start[0], step - self.sps_start[1]
         self.sps = int(steps / elapsed) if steps else None
@@ -1197,7 +1137,10 @@ class Run:
         """The learning rate, the critic's explained variance, the advantages' histograms, timings and the SPS."""
         step = self.global_step
         self.writer.add_scalar("charts/learning_rate", self.optimizer.param_groups[0]["lr"], step)
-        self.writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
+        # 1 - Var(R - V) / Var(R): the share of the returns' variance that the critic explains (nan if R is constant)
+        var = float(batch.returns.var(unbiased=False))
+        explained = math.nan if var == 0 else 1 - float((batch.returns - batch.values).var(unbiased=False)) / var
+        self.writer.add_scalar("losses/explained_variance", explained, step)
         for name, values in advantage_histograms(batch).items():
             self.writer.add_histogram(f"histograms/{name}", values, step)
         for name, seconds in timings.items():
@@ -1205,26 +1148,25 @@ class Run:
         if self.sps is not None:
             self.writer.add_scalar("charts/SPS", self.sps, step)
 
+    def crossed(self, every: int) -> bool:
+        """Whether this iteration's steps passed a multiple of `every`: logs and checkpoints are paced in steps."""
+        return self.global_step // every > (self.global_step - self.batch_size) // every
+
     def end_iteration(self) -> bool:
         """Checkpoints every checkpoint_every steps and at the end; True if a signal stopped the run (checkpointed)."""
-        every, last = self.args.checkpoint_every, self.iteration == self.num_iterations
-        if self.stopping or (every and (last or crossed_multiple(every, self.global_step, self.batch_size))):
-            self.save_checkpoint()
+        args, step, every = self.args, self.global_step, self.args.checkpoint_every
+        if self.stopping or (every and (self.iteration == self.num_iterations or self.crossed(every))):
+            save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, self.envs, args, step, self.iteration)
         if self.stopping:
             self.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
-            print(f"stopped at global_step={self.global_step}, checkpoint saved; continue with --resume {self.dir}")
+            print(f"stopped at global_step={step}, checkpoint saved; continue with --resume {self.dir}")
         return self.stopping
-
-    def save_checkpoint(self) -> None:
-        stats, args = env_statistics(self.envs, self.args), self.args
-        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, stats, args, self.global_step, self.iteration)
 
     @contextlib.contextmanager
     def guard(self):
         """Around the training loop: a Diverged names the last checkpoint; everything is closed however it ends."""
         try:
             yield
-            self.env_stats = env_statistics(self.envs, self.args)
         except Diverged as e:
             kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
             raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
@@ -1237,11 +1179,10 @@ class Run:
         """model.pt with --save-model, an evaluation with --eval-episodes, and a line that says where all went."""
         args, step = self.args, self.global_step
         if args.save_model:
-            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.envs, args, step)
             print(f"model saved to {self.dir / 'model.pt'}")
         if args.eval_episodes:
-            evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
-        # the last line: its steps, its mean return, and what it left where
+            evaluate(Policy(self.agent, args, self.envs.obs_rms.state(), self.device), args, self.dir, step)
         mean = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")

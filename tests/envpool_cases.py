@@ -87,14 +87,22 @@ def test_each_script_s_config_holds_its_defaults(algo):
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
-def test_torch_and_envpool_each_get_every_core_by_default(algo):
+def test_torch_and_envpool_each_get_every_core_by_default(algo, monkeypatch):
     """docs/envpool.md, "Threads": the rollout alternates between the two, so each takes every core (measured faster on
     2 cores than one each); a negative count is refused."""
     script = scripts[algo]
     a = script.Args()
     assert (a.torch_threads, a.env_threads) == (0, 0)
-    assert script.env_threads(a) == script.cores() == len(os.sched_getaffinity(0))
-    assert script.env_threads(dataclasses.replace(a, env_threads=3)) == 3
+    threads = []  # the threads make_envs asks EnvPool for
+
+    def make_pool(env_id, num_envs, seed, num_threads):
+        threads.append(num_threads)
+        return FakeMujoco([2] * num_envs)
+
+    monkeypatch.setattr(script, "make_pool", make_pool)
+    for env_threads in (0, 3):
+        script.make_envs(dataclasses.replace(a, num_envs=2, env_threads=env_threads), torch.device("cpu"), 1)
+    assert threads == [script.cores(), 3] and script.cores() == len(os.sched_getaffinity(0))
     with pytest.raises(script.UsageError, match="--torch-threads must not be negative, got -1"):
         script.validate_args(make_args(script, torch_threads=-1))
 
@@ -520,11 +528,10 @@ def test_restore_checkpoint_restores_the_gpu_s_generator(running_on_one_gpu):
     args = make_args()
     agent = vsop.Agent(3, 2, args)
     optimizer = vsop.make_optimizer(agent, args)
-    envs = vsop.EnvPoolVector(FakeMujoco([2]), 1, args, torch.device("cpu"))
-    state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "env_statistics": {}}
+    state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict()}
     rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
     for cuda in (cuda_fakes.cuda_state(5), None):
-        vsop.restore_checkpoint({**state, "rng": {**rng, "cuda": cuda}}, agent, optimizer, envs, "checkpoint.pt")
+        vsop.restore_checkpoint({**state, "rng": {**rng, "cuda": cuda}}, agent, optimizer, "checkpoint.pt")
     seed = int(torch.randint(2**63 - 1, (), generator=torch.Generator().set_state(rng["torch"])))
     assert [(call, value if call == "manual_seed" else int(value[0])) for call, value in running_on_one_gpu] == [
         ("set_rng_state", 5),
