@@ -474,20 +474,21 @@ def main(args: Args) -> int:
             if run.log_now(iteration):  # every log_every steps: reading the statistics makes a GPU wait
                 step = run.global_step
                 writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step)
+                if run.sps is not None:  # from this invocation's second iteration on
+                    writer.add_scalar("charts/SPS", run.sps, step)
                 for name, value in stats.items():
                     writer.add_scalar(f"losses/{name}", value, step)
                 writer.add_scalar("losses/explained_variance", explained_variance(batch), step)
                 for name, values in advantage_histograms(batch).items():
                     writer.add_histogram(f"histograms/{name}", values, step)
-            if run.end_iteration(iteration):  # progress and checkpoints; True on a stop signal
+            if run.end_iteration():  # the SPS and checkpoints; True on a stop signal
                 return EXIT_STOPPED
-    run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
+        run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
     return 0
 
 
 # ==================================================================================================
-# Plumbing: configuration, environments, checkpoints, signals, progress, evaluation. The same in every
-# script of the family (in the project this file comes from, tests/test_script_family.py keeps it so).
+# Plumbing: configuration, envs, checkpoints, signals, progress, evaluation; the same in every script of the family.
 # ==================================================================================================
 
 
@@ -510,13 +511,11 @@ def parse_args(argv: list[str] | None = None) -> Args:
     new run's exp name) over a resumed run's arguments over the defaults; --eval-only defaults to 10 episodes."""
     argv = sys.argv[1:] if argv is None else list(argv)
     args = tyro.cli(Args, args=argv)
-    defaults = Args()
+    defaults = dataclasses.replace(Args(), eval_episodes=10) if args.eval_only else Args()
     if args.resume is not None:
         saved = load_checkpoint(args.resume)[1]["args"]
         known = {f.name for f in dataclasses.fields(Args)} - set(PER_INVOCATION)
         defaults = dataclasses.replace(defaults, **{k: v for k, v in saved.items() if k in known})
-    if args.eval_only:
-        defaults = dataclasses.replace(defaults, eval_episodes=10)
     if "--cuda" in argv and not torch.cuda.is_available():
         print("warning: CUDA is not available; running on the CPU", file=sys.stderr)
     preset = [] if args.config is None else config_flags(args.config, new_run=args.resume is None)
@@ -548,9 +547,14 @@ def validate_args(args: Args) -> None:
     """Reject settings that cannot train, before anything is built; the env id first."""
     env_spaces(args.env_id)
     positive = "total_timesteps num_envs num_steps num_minibatches update_epochs width torch_threads log_every"
-    require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
-    require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
-    require(args, "checkpoint_every eval_episodes", lambda v: v >= 0, "must not be negative")
+    for names, ok, what in [
+        (positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive"),
+        ("gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+        ("checkpoint_every eval_episodes", lambda v: v >= 0, "must not be negative"),
+    ]:
+        for name in names.split():  # the first field whose value is not ok
+            if not ok(getattr(args, name)):
+                raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
     batch = args.num_envs * args.num_steps
     if batch % args.num_minibatches:
         raise UsageError(f"num_envs * num_steps = {batch} is not divisible by --num-minibatches {args.num_minibatches}")
@@ -565,13 +569,6 @@ def validate_args(args: Args) -> None:
     if args.capture_video and importlib.util.find_spec("moviepy") is None:
         raise UsageError("--capture-video needs moviepy: pip install moviepy")
     validate_algorithm_args(args)
-
-
-def require(args: Args, names: str, ok, what: str) -> None:
-    """The error of the first of the fields `names` (space-separated) whose value is not ok: --name {what}, got v."""
-    for name in names.split():
-        if not ok(getattr(args, name)):
-            raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
 
 
 def make_env(env_id: str, idx: int, args: Args, video_dir: str | None = None, evaluation: bool = False):
@@ -679,14 +676,16 @@ def set_env_statistics(envs: gym.vector.VectorEnv, stats: dict) -> None:
         envs.set_attr(name, values if len(values) == envs.num_envs else [values[0]] * envs.num_envs)
 
 
-def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: Args, step: int, iteration: int = 0):
-    """Write atomically, so that a run killed while saving keeps its last checkpoint; optimizer=None: a model.pt."""
+def save_checkpoint(path: Path, agent: Agent, optimizer, envs, args: Args, step: int, iteration: int = 0) -> None:
+    """Write atomically (a kill keeps the last file), Diverged on a non-finite parameter; optimizer=None: a model.pt."""
+    if not all(torch.isfinite(p).all() for p in agent.parameters()):
+        raise Diverged(f"non-finite parameters at iteration {iteration}")
     state = {
         "version": CHECKPOINT_VERSION,
         "algorithm": ALGORITHM,
         "args": dataclasses.asdict(args),
         "agent": agent.state_dict(),
-        "env_statistics": env_stats,
+        "env_statistics": env_statistics(envs, args),
         "global_step": step,
     }
     if optimizer is not None:
@@ -699,10 +698,14 @@ def save_checkpoint(path: Path, agent: Agent, optimizer, env_stats: dict, args: 
     os.replace(tmp, path)
 
 
-def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: gym.vector.VectorEnv, path: str) -> None:
-    """Load what save_checkpoint wrote (a model.pt holds no optimiser or RNG states: pass optimizer=None)."""
-    load_network(agent, state, path)
-    set_env_statistics(envs, state["env_statistics"])
+def restore_checkpoint(state: dict, agent: Agent, optimizer, path: str) -> None:
+    """The network of what save_checkpoint wrote and, unless optimizer=None (a model.pt has none), the optimiser and RNG
+    states; a network that does not fit is a UsageError with torch's lines, naming each parameter and its shapes."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except RuntimeError as e:
+        details = "; ".join(line.strip() for line in str(e).splitlines()[1:])
+        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
     if optimizer is not None:
         optimizer.load_state_dict(state["optimizer"])
         random.setstate(state["rng"]["python"])
@@ -714,15 +717,6 @@ def restore_checkpoint(state: dict, agent: Agent, optimizer, envs: gym.vector.Ve
             else:  # saved on the CPU: a seed drawn from its CPU state (the run's seed would replay its first numbers)
                 cpu = torch.Generator().set_state(state["rng"]["torch"])
                 torch.cuda.manual_seed(int(torch.randint(2**63 - 1, (), generator=cpu)))
-
-
-def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; one that does not fit is a UsageError naming the parameters, as torch does."""
-    try:
-        agent.load_state_dict(state["agent"])
-    except RuntimeError as e:
-        details = "; ".join(line.strip() for line in str(e).splitlines()[1:])
-        raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -744,15 +738,6 @@ def load_checkpoint(path: str) -> tuple[Path, dict]:
     return p, state
 
 
-def new_run_name(args: Args) -> str:
-    """{env_id}__{exp_name}__{seed}__{time}, never the name of an existing run folder; the characters of the env id
-    that file systems or scp mishandle ("/" of MinAtar/Breakout-v1, ":" of module:Env-v0) are "_"."""
-    env_id, stamp = re.sub(r"[^\w.-]", "_", args.env_id), int(time.time())
-    while Path("runs", f"{env_id}__{args.exp_name}__{args.seed}__{stamp}").exists():
-        stamp += 1
-    return f"{env_id}__{args.exp_name}__{args.seed}__{stamp}"
-
-
 def new_video_dir(run_name: str, kind: str, global_step: int) -> str:
     """videos/{run_name}/{kind}-{global_step}, never an existing folder: a resumed run keeps its earlier videos."""
     path, n = Path("videos", run_name, f"{kind}-{global_step}"), 1
@@ -762,53 +747,10 @@ def new_video_dir(run_name: str, kind: str, global_step: int) -> str:
     return str(path)
 
 
-class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the end of the iteration; a second signal a second or more later
-    stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
-
-    def __init__(self, checkpoint_path: Path):
-        self.requested_at, self.checkpoint_path = None, checkpoint_path
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handle)
-
-    @property
-    def requested(self) -> bool:
-        return self.requested_at is not None
-
-    def _handle(self, signum, frame):
-        if self.requested_at is None:
-            self.requested_at = time.monotonic()
-            name = signal.Signals(signum).name
-            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
-        elif time.monotonic() - self.requested_at > 1.0:
-            path = self.checkpoint_path
-            kept = "no checkpoint had been written yet: there is nothing to resume"
-            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
-
-
 def crossed_multiple(every: int, global_step: int, steps: int) -> bool:
-    """Whether the `steps` steps that ended at global_step passed a multiple of `every` (never for 0): logs and
-    checkpoints are paced in steps, whatever the number of steps an iteration takes."""
+    """Whether the `steps` steps up to global_step passed a multiple of `every` (never for 0): logs and checkpoints
+    are paced in steps, whatever the steps of an iteration."""
     return every > 0 and global_step // every > (global_step - steps) // every
-
-
-def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
-    """One line before training: what runs, where its logs go, and how."""
-    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
-    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
-    batch_size = args.num_envs * args.num_steps
-    iterations = args.total_timesteps // batch_size
-    steps = f"{iterations * batch_size:,} steps"
-    if iterations * batch_size != args.total_timesteps:
-        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
-    print(
-        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
-        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
-        f"compile {'on' if compiled else 'off'}",
-        flush=True,
-    )
-    if checkpoint is not None:
-        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
 
 
 def linear_lr(start_lr: float, start_iteration: int, num_iterations: int, iteration: int) -> float:
@@ -823,9 +765,8 @@ def explained_variance(batch: Batch) -> float:
 
 
 def compile_gradient(args: Args):
-    """loss_and_gradient under torch.compile unless --no-compile: the loss, the backward pass and the clipping in one
-    graph (the optimiser's step stays out: torch.optim breaks a graph). If the first call fails (torch.compile needs
-    a C++ compiler on the CPU; a C compiler and Python's headers on CUDA), a warning, and uncompiled from then on."""
+    """loss_and_gradient (loss, backward pass, clipping) in one graph unless --no-compile (the optimiser's step breaks
+    graphs); if compiling fails (it takes a C++ compiler; CUDA: a C compiler, Python's headers), warns, runs eager."""
     if not args.compile:
         return loss_and_gradient
     import torch._inductor.config
@@ -851,8 +792,7 @@ def compile_gradient(args: Args):
 
 
 def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], iteration: int) -> None:
-    """Raise Diverged if the loss or the gradient norm of a minibatch was non-finite, naming the first one.
-    Checked once per update, not per minibatch, where it would make the CPU wait for the GPU."""
+    """Diverged on the first non-finite loss or gradient norm of the minibatches: one check (a sync) per update."""
     finite = torch.isfinite(torch.stack([torch.stack(losses), torch.stack(grad_norms)]))
     if not finite.all():
         first = int((~finite.all(0)).nonzero()[0])
@@ -860,9 +800,8 @@ def check_finite(losses: list[torch.Tensor], grad_norms: list[torch.Tensor], ite
 
 
 class Policy:
-    """A trained policy for use in Python (load_policy reads one from a run): numpy observations in (one, or a
-    batch), numpy actions out. Acts as the evaluation does: observations normalised with the run's statistics,
-    frozen, no dropout; deterministic=True takes the most probable action, False samples one."""
+    """A trained policy (load_policy reads one): numpy observations in (one, or a batch), numpy actions out, as the
+    evaluation acts: obs_rms frozen, no dropout; deterministic=True takes the most probable action, False samples."""
 
     def __init__(self, agent: Agent, args: Args, env_stats: dict, device: torch.device):
         self.agent, self.device = agent.eval(), device
@@ -886,7 +825,7 @@ def load_policy(path: str, device: str | torch.device = "cpu") -> Policy:
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
     obs_space, action_space = env_spaces(args.env_id)
     agent = Agent(gym.spaces.flatdim(obs_space), gym.spaces.flatdim(action_space), args).to(device)
-    load_network(agent, state, path)
+    restore_checkpoint(state, agent, None, path)
     return Policy(agent, args, state["env_statistics"], torch.device(device))
 
 
@@ -926,7 +865,13 @@ class Run:
                 raise UsageError(f"--resume {path}: a saved model, not a checkpoint; evaluate it with --eval-only")
             self.dir = path.parent
         else:
-            self.dir = Path("runs", new_run_name(args))
+            # runs/{env_id}__{exp_name}__{seed}__{time}, never an existing run folder; the characters of the env id
+            # that file systems or scp mishandle ("/" of MinAtar/Breakout-v1, ":" of module:Env-v0) are "_"
+            env_id, stamp = re.sub(r"[^\w.-]", "_", args.env_id), int(time.time())
+            name = f"{env_id}__{args.exp_name}__{args.seed}"
+            while Path("runs", f"{name}__{stamp}").exists():
+                stamp += 1
+            self.dir = Path("runs", f"{name}__{stamp}")
         self.checkpoint_path = self.dir / "checkpoint.pt"
         self.batch_size = args.num_envs * args.num_steps
         self.num_iterations = args.total_timesteps // self.batch_size
@@ -951,7 +896,8 @@ class Run:
         Returns the TensorBoard writer; None if there is nothing to train (--eval-only, or a finished run)."""
         self.agent, self.optimizer, self.envs, args, checkpoint = agent, optimizer, envs, self.args, self.checkpoint
         if checkpoint is not None:
-            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, envs, args.resume)
+            restore_checkpoint(checkpoint, agent, None if args.eval_only else optimizer, args.resume)
+            set_env_statistics(envs, checkpoint["env_statistics"])
             if args.eval_only or self.iteration >= self.num_iterations:
                 envs.close()
                 if args.eval_only:
@@ -960,7 +906,18 @@ class Run:
                 else:
                     print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
                 return None
-        print_summary(args, self.dir, self.device, compiled, checkpoint)
+        config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
+        batch, n = self.batch_size, self.num_iterations
+        steps = f"{n * batch:,} steps"  # whole iterations, as many as the budget holds
+        if n * batch != args.total_timesteps:
+            steps += f" ({n:,} whole iterations of {batch:,}; --total-timesteps {args.total_timesteps:,})"
+        print(
+            f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | config {config or 'none'} | "
+            f"run folder {self.dir} | device {self.device.type} | compile {'on' if compiled else 'off'}",
+            flush=True,
+        )
+        if checkpoint is not None:
+            print(f"resuming {self.dir} at global_step={self.global_step}; episodes restart from a fresh reset")
         if self.train_video_dir is not None:
             print(f"recording episodes of training env 0 to {self.train_video_dir}/")
         # the learning rate under --anneal-lr: linear, reaching 0 just after the last iteration; a resumed run goes on
@@ -982,18 +939,31 @@ class Run:
             )
         # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
         self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if self.checkpoint else None)
-        self.stop = StopRequest(self.checkpoint_path)  # before the first checkpoint, which a signal may follow
+        self.stop_requested_at = None  # the time of the first SIGINT or SIGTERM, which may come before any checkpoint
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self.on_signal)
         if self.checkpoint is None:
             table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
-                self.save_checkpoint(0, 0, env_statistics(self.envs, args))
-        total = self.num_iterations * self.batch_size  # the progress: tqdm's bar with --progress, else plain lines
-        self.bar = tqdm(total=total, initial=self.global_step, unit="step", disable=not args.progress)
+                save_checkpoint(self.checkpoint_path, agent, optimizer, envs, args, 0)
+        # the progress: tqdm's bar with --progress, else plain lines
+        self.bar = tqdm(total=n * batch, initial=self.global_step, unit="step", disable=not args.progress)
         self.returns = collections.deque(maxlen=20)  # of the last training episodes
-        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration
+        self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration, which compiles
         self.print = self.bar.write if args.progress else lambda message: print(message, flush=True)
         return self.writer
+
+    def on_signal(self, signum, frame):
+        """SIGINT or SIGTERM: stop at the end of the iteration; a second signal a second or more later stops at once."""
+        if self.stop_requested_at is None:
+            self.stop_requested_at = time.monotonic()
+            name = signal.Signals(signum).name
+            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
+        elif time.monotonic() - self.stop_requested_at > 1.0:  # sooner: the first again, as `uv run` forwards it
+            path = self.checkpoint_path
+            kept = "no checkpoint had been written yet: there is nothing to resume"
+            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
 
     def on_episode(self, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of the iteration under way."""
@@ -1007,62 +977,45 @@ class Run:
         self.returns.append(episodic_return)
 
     def log_now(self, iteration: int) -> bool:
-        """Whether the iteration that just ended logs: every log_every steps, the last one, and one that a signal
-        stops; not every iteration, which would cost more than the iteration for short rollouts (A3C's 5 steps)."""
-        last = iteration == self.num_iterations
-        return last or self.stop.requested or crossed_multiple(self.args.log_every, self.global_step, self.batch_size)
-
-    def show_progress(self, iteration: int, step: int, show: bool = True) -> int | None:
-        """The end of an iteration, shown if show; returns the SPS if shown, from the end of this invocation's first
-        iteration on (None at that one): it includes torch.compile's compilation."""
-        self.sps_start = self.sps_start or (time.time(), step)
-        if not show:
-            return None
+        """Whether the iteration just done logs, and then the progress: every log_every steps (each iteration would cost
+        more than A3C's 5 steps), the last, one a signal stops; SPS (.sps) from this invocation's first iteration on."""
+        self.iteration, last, step = iteration, iteration == self.num_iterations, self.global_step
+        self.stopping = self.stop_requested_at is not None and not last
+        self.sps_start, self.sps = self.sps_start or (time.time(), step), None
+        if not (self.stopping or last or crossed_multiple(self.args.log_every, step, self.batch_size)):
+            return False
         elapsed, steps = time.time() - self.sps_start[0], step - self.sps_start[1]
-        sps = int(steps / elapsed) if steps else None
+        self.sps = int(steps / elapsed) if steps else None
         mean_return = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         self.bar.update(step - self.bar.n)
         self.bar.set_postfix_str(f"mean_return={mean_return}")
         if self.bar.disable:
-            eta = datetime.timedelta(seconds=(self.bar.total - step) // sps) if sps else "n/a"
+            eta = datetime.timedelta(seconds=(self.bar.total - step) // self.sps) if self.sps else "n/a"
             self.print(
-                f"iteration {iteration}/{self.num_iterations}, global_step={step}, SPS={sps or 'n/a'}, "
+                f"iteration {iteration}/{self.num_iterations}, global_step={step}, SPS={self.sps or 'n/a'}, "
                 f"mean_return(last 20)={mean_return}, ETA={eta}"
             )
-        return sps
+        return True
 
-    def end_iteration(self, iteration: int) -> bool:
-        """The progress and SPS if the iteration logs, the checkpoints; True if a signal stopped the run (saved)."""
-        args, step, last = self.args, self.global_step, iteration == self.num_iterations
-        self.iteration = iteration
-        stopping = self.stop.requested and not last
-        sps = self.show_progress(iteration, step, show=self.log_now(iteration))
-        if sps is not None:
-            self.writer.add_scalar("charts/SPS", sps, step)
+    def end_iteration(self) -> bool:
+        """The checkpoints; True if a signal stopped the run (checkpointed)."""
+        args, step, last = self.args, self.global_step, self.iteration == self.num_iterations
         every = args.checkpoint_every  # in steps
-        if stopping or (every and last) or crossed_multiple(every, step, self.batch_size):
-            self.save_checkpoint(step, iteration, env_statistics(self.envs, args))
-        if stopping:
+        if self.stopping or (every and last) or crossed_multiple(every, step, self.batch_size):
+            save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, self.envs, args, step, self.iteration)
+        if self.stopping:
             self.bar.close()  # tqdm draws the bar once more when it closes: before the message, not after
             print(
                 f"stopped at global_step={step}; checkpoint saved to {self.checkpoint_path}; "
                 f"continue with --resume {self.dir}"
             )
-        return stopping
-
-    def save_checkpoint(self, global_step: int, iteration: int, env_stats: dict) -> None:
-        """The training checkpoint, if the parameters are finite (Diverged if not: the last one stays)."""
-        if not all(torch.isfinite(p).all() for p in self.agent.parameters()):
-            raise Diverged(f"non-finite parameters at iteration {iteration}")
-        save_checkpoint(self.checkpoint_path, self.agent, self.optimizer, env_stats, self.args, global_step, iteration)
+        return self.stopping
 
     @contextlib.contextmanager
     def guard(self):
         """Around the training loop: a Diverged names the last checkpoint; the bar, the writer and the envs close."""
         try:
             yield
-            if not self.envs.closed:  # asynchronous workers (A3C) step envs of their own
-                self.env_stats = env_statistics(self.envs, self.args)
         except Diverged as e:
             kept = f"the last checkpoint, {self.checkpoint_path}, holds finite parameters"
             raise Diverged(f"{e}; {kept if self.checkpoint_path.exists() else 'no checkpoint was written'}") from None
@@ -1072,13 +1025,14 @@ class Run:
             self.envs.close()
 
     def finish(self) -> None:
-        """A finished run's end: --save-model's model.pt, --eval-episodes' evaluation, a line of what went where."""
+        """A finished run's end, in guard (the envs open): model.pt, the evaluation, a line that says where all went."""
         args, step = self.args, self.global_step
+        self.bar.close()  # before the lines that follow
         if args.save_model:
-            save_checkpoint(self.dir / "model.pt", self.agent, None, self.env_stats, args, step)
+            save_checkpoint(self.dir / "model.pt", self.agent, None, self.envs, args, step, self.iteration)
             print(f"model saved to {self.dir / 'model.pt'}")
         if args.eval_episodes:
-            evaluate(Policy(self.agent, args, self.env_stats, self.device), args, self.dir, step)
+            evaluate(Policy(self.agent, args, env_statistics(self.envs, args), self.device), args, self.dir, step)
         mean = f"{np.mean(self.returns):.1f}" if self.returns else "n/a"
         kept = ["TensorBoard logs"] + ["checkpoint.pt"] * bool(args.checkpoint_every) + ["model.pt"] * args.save_model
         print(f"finished at global_step={step}, mean_return(last 20)={mean}; {', '.join(kept)} in {self.dir}/")
@@ -1090,6 +1044,6 @@ if __name__ == "__main__":
     except (UsageError, Diverged) as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(2 if isinstance(e, UsageError) else 3)
-    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+    except KeyboardInterrupt as e:  # a second signal (Run.on_signal says what is kept), or one during start-up
         print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

@@ -93,13 +93,13 @@ def saved_run(module, folder: Path, **overrides):
     envs.reset(seed=0)
     for _ in range(50):
         envs.step(envs.action_space.sample())
-    stats = module.env_statistics(envs, args)
-    envs.close()
     torch.manual_seed(0)
     agent = module.Agent(11, 3, args)
     with torch.no_grad():
         agent.actor_mean[-1].bias[0] = 5.0  # the first action's mean outside [-1, 1]
-    module.save_checkpoint(folder / "model.pt", agent, None, stats, args, 100)
+    module.save_checkpoint(folder / "model.pt", agent, None, envs, args, 100)
     optimizer = module.make_optimizer(agent, args)
-    module.save_checkpoint(folder / "checkpoint.pt", agent, optimizer, stats, args, 100, 1)
+    module.save_checkpoint(folder / "checkpoint.pt", agent, optimizer, envs, args, 100, 1)
+    stats = module.env_statistics(envs, args)
+    envs.close()
     return args, agent, stats

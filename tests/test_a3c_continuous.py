@@ -142,7 +142,7 @@ def test_worker_statistics_split_and_merge_a_checkpoint_s():
     stats = {"obs_rms": ["w0e0", "w0e1", "w1e0", "w1e1"], "return_rms": [0, 1, 2, 3]}
     parts = [a3c.worker_statistics(stats, w, 2) for w in range(2)]
     assert parts[1] == {"obs_rms": ["w1e0", "w1e1"], "return_rms": [2, 3]}
-    assert a3c.merged_statistics(parts) == stats
+    assert a3c.env_statistics(a3c.WorkerEnvs(parts), a3c.Args()) == stats  # what a checkpoint keeps, as of one env
     # statistics of a synchronous run (one env): every worker starts from them
     assert a3c.worker_statistics({"obs_rms": ["sync"]}, 1, 1) == {"obs_rms": ["sync"]}
 

@@ -49,11 +49,7 @@ def test_a_no_cuda_run_never_initialises_cuda_and_resumes_without_it(tmp_path, t
 def restore_into_a_new_agent(state: dict) -> None:
     args = vsop.Args(progress=False, cuda=False, env_id="Hopper-v4")
     agent = vsop.Agent(11, 3, args)
-    envs = vsop.make_envs(args, 1)
-    try:
-        vsop.restore_checkpoint(state, agent, vsop.make_optimizer(agent, args), envs, "checkpoint.pt")
-    finally:
-        envs.close()
+    vsop.restore_checkpoint(state, agent, vsop.make_optimizer(agent, args), "checkpoint.pt")
 
 
 def checkpoint_with_cuda_state(cuda) -> dict:
@@ -75,7 +71,7 @@ def test_a_run_on_cuda_saves_and_restores_the_state_of_its_gpu(tmp_path, running
     agent = vsop.Agent(11, 3, args)
     envs = vsop.make_envs(args, 1)
     path = tmp_path / "checkpoint.pt"
-    vsop.save_checkpoint(path, agent, vsop.make_optimizer(agent, args), vsop.env_statistics(envs, args), args, 0, 0)
+    vsop.save_checkpoint(path, agent, vsop.make_optimizer(agent, args), envs, args, 0, 0)
     envs.close()
     state = torch.load(path, weights_only=False)
     assert torch.equal(state["rng"]["cuda"], cuda_state(7))

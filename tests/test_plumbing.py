@@ -22,14 +22,37 @@ MODULES = {script: load_script(script) for script in SCRIPTS}
 vsop = MODULES["vsop_continuous"]
 
 
+def print_summary(module, args) -> None:
+    """The summary line of a new run: the ProcGen scripts' print_summary, or what Run.start prints first (in the
+    current folder, no checkpoint: nothing is trained, agent, optimiser and envs are not looked at)."""
+    if hasattr(module, "print_summary"):
+        module.print_summary(args, Path("runs/r"), torch.device("cpu"), False, None)
+        return
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    threads = torch.get_num_threads()
+    run = module.Run(dataclasses.replace(args, cuda=False, progress=False, checkpoint_every=0))
+    try:
+        assert run.start(None, None, None, compiled=False) is run.writer
+        run.writer.close()
+        run.bar.close()
+    finally:
+        torch.set_num_threads(threads)
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+
+
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_the_summary_says_how_many_steps_run_when_the_budget_is_no_whole_number_of_iterations(capsys, script):
+def test_the_summary_says_how_many_steps_run_when_the_budget_is_no_whole_number_of_iterations(
+    capsys, script, tmp_path, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")  # what Run sets without --cuda, put back afterwards
     module = MODULES[script]
     base = module.Args(num_envs=1, num_steps=2048, exp_name="x")
     for total, steps in [(20_000, "18,432 steps (9 whole iterations of 2,048; --total-timesteps 20,000)"),
                          (20_480, "20,480 steps")]:  # fmt: skip
         args = dataclasses.replace(base, total_timesteps=total)
-        module.print_summary(args, Path("runs/r"), torch.device("cpu"), False, None)
+        print_summary(module, args)
         line = capsys.readouterr().out.splitlines()[0]
         assert line.startswith(f"{script}.py: {args.env_id} for {steps} | exp_name x | ")
 
@@ -37,18 +60,24 @@ def test_the_summary_says_how_many_steps_run_when_the_budget_is_no_whole_number_
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_second_signal_says_whether_a_checkpoint_is_kept(tmp_path, script):
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    module, path = MODULES[script], tmp_path / "checkpoint.pt"
+    if hasattr(module, "StopRequest"):  # the ProcGen scripts
+        stop = module.StopRequest(path)
+        handle, requested_at = stop._handle, "requested_at"
+    else:  # Run.on_signal, the handler Run.start installs, of a run whose checkpoint is path
+        stop = module.Run.__new__(module.Run)
+        stop.checkpoint_path, stop.stop_requested_at = path, None
+        handle, requested_at = stop.on_signal, "stop_requested_at"
     try:
-        path = tmp_path / "checkpoint.pt"
-        stop = MODULES[script].StopRequest(path)
-        stop._handle(signal.SIGINT, None)
-        assert stop.requested
-        stop._handle(signal.SIGINT, None)  # at once: the same signal delivered twice, no stop yet
-        stop.requested_at -= 2.0
+        handle(signal.SIGINT, None)
+        assert getattr(stop, requested_at) is not None
+        handle(signal.SIGINT, None)  # at once: the same signal delivered twice, no stop yet
+        setattr(stop, requested_at, getattr(stop, requested_at) - 2.0)
         with pytest.raises(KeyboardInterrupt, match="^no checkpoint had been written yet: there is nothing to resume$"):
-            stop._handle(signal.SIGINT, None)
+            handle(signal.SIGINT, None)
         path.write_bytes(b"")
         with pytest.raises(KeyboardInterrupt, match=f"^the last checkpoint written, {path}, is kept$"):
-            stop._handle(signal.SIGINT, None)
+            handle(signal.SIGINT, None)
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)

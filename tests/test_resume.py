@@ -51,7 +51,8 @@ def test_sigterm_checkpoints_and_resume_continues_the_run(tmp_path, capsys, scri
     agent = module.Agent(11, 3, args)
     optimizer = module.make_optimizer(agent, args)
     random.seed(123), np.random.seed(123), torch.manual_seed(123)  # states that differ from the checkpoint's
-    module.restore_checkpoint(stopped, agent, optimizer, envs, str(run_dir))
+    module.restore_checkpoint(stopped, agent, optimizer, str(run_dir))
+    module.set_env_statistics(envs, stopped["env_statistics"])  # as Run.start does after restore_checkpoint
     assert random.getstate() == stopped["rng"]["python"]
     numpy_state = np.random.get_state()
     assert numpy_state[0] == stopped["rng"]["numpy"][0] and np.array_equal(numpy_state[1], stopped["rng"]["numpy"][1])

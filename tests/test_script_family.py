@@ -196,7 +196,7 @@ def test_the_comparison_finds_a_changed_line(tmp_path):
     renamed.write_text(template.read_text().replace("vsop_continuous", "renamed_continuous"))
     assert differences([template, renamed]) == []  # the script's own name aside
     assert differences([template, renamed, copy]) == [
-        "new_run_name differs: vsop_continuous.py, renamed_continuous.py | copy_continuous.py"
+        "Run differs: vsop_continuous.py, renamed_continuous.py | copy_continuous.py"
     ]
 
 
@@ -250,7 +250,7 @@ def test_twin_comparison_finds_a_changed_line(tmp_path):
     changed = tmp_path / "vsop_discrete.py"
     text = discrete.read_text().replace("stamp += 1", "stamp += 2")
     changed.write_text(text.replace("logits = self.actor(obs)", "logits = self.actor(obs) * 1"))
-    assert twin_differences(continuous, changed) == ["new_run_name differs: vsop_continuous.py | vsop_discrete.py"]
+    assert twin_differences(continuous, changed) == ["Run differs: vsop_continuous.py | vsop_discrete.py"]
 
 
 def test_the_discrete_family_s_categorical_log_prob_is_the_procgen_family_s():

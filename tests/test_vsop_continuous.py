@@ -81,14 +81,15 @@ def test_the_learning_rate_is_linear_and_an_extended_run_continues_it(tmp_path, 
         """run.lr_at of a new run, or of one resumed from a checkpoint of iteration saved_at, learning rate saved_lr."""
         agent = vsop.Agent(11, 3, args)
         optimizer = vsop.make_optimizer(agent, args)
-        if saved_at is not None:
-            optimizer.param_groups[0]["lr"] = saved_lr
-            path = tmp_path / f"saved-{saved_at}-{args.total_timesteps}" / "checkpoint.pt"
-            path.parent.mkdir()
-            vsop.save_checkpoint(path, agent, optimizer, {}, args, saved_at * 64, saved_at)
-            args = dataclasses.replace(args, resume=str(path))
-        run, envs = vsop.Run(args), vsop.make_envs(args, 1)
+        envs = vsop.make_envs(args, 1)
         try:
+            if saved_at is not None:
+                optimizer.param_groups[0]["lr"] = saved_lr
+                path = tmp_path / f"saved-{saved_at}-{args.total_timesteps}" / "checkpoint.pt"
+                path.parent.mkdir()
+                vsop.save_checkpoint(path, agent, optimizer, envs, args, saved_at * 64, saved_at)
+                args = dataclasses.replace(args, resume=str(path))
+            run = vsop.Run(args)
             run.start(agent, optimizer, envs, compiled=False)
             run.writer.close()
             run.bar.close()
