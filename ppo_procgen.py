@@ -494,7 +494,8 @@ def main(args: Args) -> int:
     agent = Agent(envs.num_actions, args).to(run.device)
     optimizer = make_optimizer(agent, args)
     gradient_fn = compile_gradient(args)
-    writer = run.start(agent, optimizer, envs, test_envs, gradient_fn is not loss_and_gradient)  # resumes; summary line
+    # restores --resume's checkpoint; the summary line, signal handlers, progress
+    writer = run.start(agent, optimizer, envs, compiled=gradient_fn is not loss_and_gradient, test_envs=test_envs)
     if writer is None:  # the run had already finished
         return 0
 
@@ -589,9 +590,14 @@ def validate_args(args: Args) -> None:
     if args.env_id not in GAMES:
         raise UsageError(f"unknown game {args.env_id!r}; --env-id is one of {', '.join(GAMES)}")
     positive = "total_timesteps num_envs num_steps num_minibatches update_epochs torch_threads value_chunk_size"
-    require(args, positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive")
-    require(args, "gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]")
-    require(args, "num_levels start_level checkpoint_every", lambda v: v >= 0, "must not be negative")
+    for names, ok, what in [
+        (positive + " learning_rate max_grad_norm adam_eps", lambda v: v > 0, "must be positive"),
+        ("gamma gae_lambda", lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+        ("num_levels start_level checkpoint_every", lambda v: v >= 0, "must not be negative"),
+    ]:
+        for name in names.split():  # the first field whose value is not ok
+            if not ok(getattr(args, name)):
+                raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
     batch = args.num_envs * args.num_steps
     if batch % args.num_minibatches:
         raise UsageError(f"num_envs * num_steps = {batch} is not divisible by --num-minibatches {args.num_minibatches}")
@@ -600,13 +606,6 @@ def validate_args(args: Args) -> None:
     if args.track and importlib.util.find_spec("wandb") is None:
         raise UsageError("--track needs wandb: pip install wandb (with uv: uv run --extra wandb ...)")
     validate_algorithm_args(args)
-
-
-def require(args: Args, names: str, ok, what: str) -> None:
-    """The error of the first of the fields `names` (space-separated) whose value is not ok: --name {what}, got v."""
-    for name in names.split():
-        if not ok(getattr(args, name)):
-            raise UsageError(f"--{name.replace('_', '-')} {what}, got {getattr(args, name)}")
 
 
 class EnvPoolVector:
@@ -695,13 +694,21 @@ def save_checkpoint(path: Path, agent: Agent, optimizer, envs: EnvPoolVector, ar
     os.replace(tmp, path)
 
 
-def load_network(agent: Agent, state: dict, path: str) -> None:
-    """The saved network into agent; one that does not fit (edited code, flags) is a UsageError with torch's lines."""
+def restore_checkpoint(state: dict, agent: Agent, optimizer, path: str) -> None:
+    """The network of what save_checkpoint wrote and, unless optimizer=None (a model.pt has none), the optimiser and RNG
+    states; a network that does not fit is a UsageError with torch's lines, naming each parameter and its shapes."""
     try:
         agent.load_state_dict(state["agent"])
     except RuntimeError as e:
         details = "; ".join(line.strip() for line in str(e).splitlines()[1:])
         raise UsageError(f"--resume {path}: the saved network does not fit this script's ({details})") from None
+    if optimizer is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        random.setstate(state["rng"]["python"])
+        np.random.set_state(state["rng"]["numpy"])
+        torch.set_rng_state(state["rng"]["torch"])
+        if torch.cuda.is_initialized() and state["rng"]["cuda"] is not None:  # the run uses a GPU, as it did
+            torch.cuda.set_rng_state(state["rng"]["cuda"])
 
 
 def load_checkpoint(path: str) -> tuple[Path, dict]:
@@ -732,7 +739,7 @@ def load_policy(path: str, device: str | torch.device = "cpu"):
     known = {f.name for f in dataclasses.fields(Args)}
     args = dataclasses.replace(Args(), **{k: v for k, v in state["args"].items() if k in known})
     agent = Agent(state["agent"]["actor.weight"].shape[0], args).to(device).eval()
-    load_network(agent, state, path)
+    restore_checkpoint(state, agent, None, path)
 
     def policy(obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         obs = np.asarray(obs)
@@ -742,49 +749,6 @@ def load_policy(path: str, device: str | torch.device = "cpu"):
         return action.cpu().numpy().reshape(obs.shape[:-3])
 
     return policy
-
-
-class StopRequest:
-    """SIGINT and SIGTERM ask the run to stop at the end of the iteration; a second signal a second or more later
-    stops at once (one sooner is the first delivered twice: `uv run` forwards what the process group received)."""
-
-    def __init__(self, checkpoint_path: Path):
-        self.requested_at, self.checkpoint_path = None, checkpoint_path
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handle)
-
-    @property
-    def requested(self) -> bool:
-        return self.requested_at is not None
-
-    def _handle(self, signum, frame):
-        if self.requested_at is None:
-            self.requested_at = time.monotonic()
-            name = signal.Signals(signum).name
-            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
-        elif time.monotonic() - self.requested_at > 1.0:
-            path = self.checkpoint_path
-            kept = "no checkpoint had been written yet: there is nothing to resume"
-            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
-
-
-def print_summary(args: Args, run_dir: Path, device: torch.device, compiled: bool, checkpoint: dict | None) -> None:
-    """One line before training: what runs, where its logs go, and how."""
-    config = args.config or (checkpoint["args"].get("config") if checkpoint else None)
-    # a run is whole iterations: a budget that is no multiple of the batch stops at the last one that fits
-    batch_size = args.num_envs * args.num_steps
-    iterations = args.total_timesteps // batch_size
-    steps = f"{iterations * batch_size:,} steps"
-    if iterations * batch_size != args.total_timesteps:
-        steps += f" ({iterations:,} whole iterations of {batch_size:,}; --total-timesteps {args.total_timesteps:,})"
-    print(
-        f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | "
-        f"config {config or 'none'} | run folder {run_dir} | device {device.type} | "
-        f"compile {'on' if compiled else 'off'}",
-        flush=True,
-    )
-    if checkpoint is not None:
-        print(f"resuming {run_dir} at global_step={checkpoint['global_step']}; episodes restart from a fresh reset")
 
 
 def explained_variance(batch: Batch) -> float:
@@ -824,32 +788,35 @@ class Run:
             os.environ["CUDA_VISIBLE_DEVICES"] = ""
         self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
-    def start(self, agent: Agent, optimizer, envs: EnvPoolVector, test_envs: EnvPoolVector | None, compiled: bool):
+    def start(self, agent: Agent, optimizer, envs: EnvPoolVector, compiled: bool, test_envs=None):
         """Take over what the run trains, restored from --resume's checkpoint; the summary line, the learning rate,
         wandb, signals, progress, a first checkpoint. Returns the TensorBoard writer; None if the run had finished."""
         args, state = self.args, self.checkpoint
         self.agent, self.optimizer, self.envs = agent, optimizer, envs
         self.all_envs = [envs] if test_envs is None else [envs, test_envs]
-        if state is not None:  # what save_checkpoint wrote
-            load_network(agent, state, args.resume)
+        if state is not None:
+            restore_checkpoint(state, agent, optimizer, args.resume)
             vars(envs.return_rms).update(state["env_statistics"].get("return_rms", {}))
-            optimizer.load_state_dict(state["optimizer"])
-            random.setstate(state["rng"]["python"])
-            np.random.set_state(state["rng"]["numpy"])
-            torch.set_rng_state(state["rng"]["torch"])
-            if torch.cuda.is_initialized() and state["rng"]["cuda"] is not None:  # the run uses a GPU, as it did
-                torch.cuda.set_rng_state(state["rng"]["cuda"])
             if self.iteration >= self.num_iterations:
                 print(f"{self.dir} already finished at global_step={self.global_step}; nothing to do")
                 for vector_env in self.all_envs:
                     vector_env.close()
                 return None
-        print_summary(args, self.dir, self.device, compiled, state)
+        config = args.config or (state["args"].get("config") if state else None)
+        batch, n = self.batch_size, self.num_iterations
+        steps = f"{n * batch:,} steps"  # whole iterations, as many as the budget holds
+        if n * batch != args.total_timesteps:
+            steps += f" ({n:,} whole iterations of {batch:,}; --total-timesteps {args.total_timesteps:,})"
+        print(
+            f"{SCRIPT}.py: {args.env_id} for {steps} | exp_name {args.exp_name} | config {config or 'none'} | "
+            f"run folder {self.dir} | device {self.device.type} | compile {'on' if compiled else 'off'}",
+            flush=True,
+        )
+        if state is not None:
+            print(f"resuming {self.dir} at global_step={self.global_step}; episodes restart from a fresh reset")
         # the learning rate under --anneal-lr: linear, reaching 0 just after the last iteration; a resumed run continues
         # the line from its last learning rate (a larger --total-timesteps stretches the rest)
-        first, lr, n = 1, args.learning_rate, self.num_iterations
-        if state is not None and self.iteration > 0:
-            first, lr = self.iteration, optimizer.param_groups[0]["lr"]
+        first, lr = (self.iteration, optimizer.param_groups[0]["lr"]) if self.iteration > 0 else (1, args.learning_rate)
         self.lr_at = lambda iteration: lr * (n + 1 - iteration) / (n + 1 - first)
         if args.track:
             import wandb
@@ -866,18 +833,31 @@ class Run:
             )
         # purge_step hides what a killed run logged after its last checkpoint, so no step is logged twice
         self.writer = SummaryWriter(str(self.dir), purge_step=self.global_step + 1 if state else None)
-        self.stop = StopRequest(self.checkpoint_path)  # before the first checkpoint, which a signal may follow
+        self.stop_requested_at = None  # the time of the first SIGINT or SIGTERM, which may come before any checkpoint
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self.on_signal)
         if state is None:
             table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
             if args.checkpoint_every:  # a finite state to go back to, should the first iterations diverge
                 save_checkpoint(self.checkpoint_path, agent, optimizer, envs, args, 0)
-        total = self.num_iterations * self.batch_size  # the progress: tqdm's bar with --progress, else plain lines
-        self.bar = tqdm(total=total, initial=self.global_step, unit="step", disable=not args.progress)
+        # the progress: tqdm's bar with --progress, else plain lines
+        self.bar = tqdm(total=n * batch, initial=self.global_step, unit="step", disable=not args.progress)
         self.returns = collections.deque(maxlen=20)  # of the last training episodes
         self.sps_start = None  # (time, global_step) at the end of this invocation's first iteration
         self.print = self.bar.write if args.progress else lambda message: print(message, flush=True)
         return self.writer
+
+    def on_signal(self, signum, frame):
+        """SIGINT or SIGTERM: stop at the end of the iteration; a second signal a second or more later stops at once."""
+        if self.stop_requested_at is None:
+            self.stop_requested_at = time.monotonic()
+            name = signal.Signals(signum).name
+            print(f"\n{name}: stopping after this iteration (again to stop now)", file=sys.stderr, flush=True)
+        elif time.monotonic() - self.stop_requested_at > 1.0:  # sooner: the first again, as `uv run` forwards it
+            path = self.checkpoint_path
+            kept = "no checkpoint had been written yet: there is nothing to resume"
+            raise KeyboardInterrupt(f"the last checkpoint written, {path}, is kept" if path.exists() else kept)
 
     def on_episode(self, kind: str, step: int, episodic_return: float, length: int) -> None:
         """An episode that ended at the rollout's step `step` of this iteration; kind: "charts" (training) or "test"."""
@@ -893,7 +873,7 @@ class Run:
         """The progress, the SPS and the checkpoints of an iteration's end; True if a signal stopped the run (saved)."""
         args, step, last = self.args, self.global_step, iteration == self.num_iterations
         self.iteration = iteration
-        stopping = self.stop.requested and not last
+        stopping = self.stop_requested_at is not None and not last
         # the SPS from the end of this invocation's first iteration on: that one includes torch.compile's compilation
         self.sps_start = self.sps_start or (time.time(), step)
         elapsed, steps = time.time() - self.sps_start[0], step - self.sps_start[1]
@@ -989,6 +969,6 @@ if __name__ == "__main__":
     except (UsageError, Diverged) as e:
         print(f"{SCRIPT}.py: error: {e}", file=sys.stderr)
         sys.exit(2 if isinstance(e, UsageError) else 3)
-    except KeyboardInterrupt as e:  # a second signal (StopRequest says what is kept), or one during start-up
+    except KeyboardInterrupt as e:  # a second signal (Run.on_signal says what is kept), or one during start-up
         print(f"{SCRIPT}.py: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         sys.exit(130)

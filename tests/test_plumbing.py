@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -23,11 +22,8 @@ vsop = MODULES["vsop_continuous"]
 
 
 def print_summary(module, args) -> None:
-    """The summary line of a new run: the ProcGen scripts' print_summary, or what Run.start prints first (in the
-    current folder, no checkpoint: nothing is trained, agent, optimiser and envs are not looked at)."""
-    if hasattr(module, "print_summary"):
-        module.print_summary(args, Path("runs/r"), torch.device("cpu"), False, None)
-        return
+    """The summary line of a new run: what Run.start prints first (in the current folder, no checkpoint: nothing is
+    trained, agent, optimiser and envs are not looked at)."""
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     threads = torch.get_num_threads()
     run = module.Run(dataclasses.replace(args, cuda=False, progress=False, checkpoint_every=0))
@@ -59,28 +55,18 @@ def test_the_summary_says_how_many_steps_run_when_the_budget_is_no_whole_number_
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_second_signal_says_whether_a_checkpoint_is_kept(tmp_path, script):
-    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    module, path = MODULES[script], tmp_path / "checkpoint.pt"
-    if hasattr(module, "StopRequest"):  # the ProcGen scripts
-        stop = module.StopRequest(path)
-        handle, requested_at = stop._handle, "requested_at"
-    else:  # Run.on_signal, the handler Run.start installs, of a run whose checkpoint is path
-        stop = module.Run.__new__(module.Run)
-        stop.checkpoint_path, stop.stop_requested_at = path, None
-        handle, requested_at = stop.on_signal, "stop_requested_at"
-    try:
-        handle(signal.SIGINT, None)
-        assert getattr(stop, requested_at) is not None
-        handle(signal.SIGINT, None)  # at once: the same signal delivered twice, no stop yet
-        setattr(stop, requested_at, getattr(stop, requested_at) - 2.0)
-        with pytest.raises(KeyboardInterrupt, match="^no checkpoint had been written yet: there is nothing to resume$"):
-            handle(signal.SIGINT, None)
-        path.write_bytes(b"")
-        with pytest.raises(KeyboardInterrupt, match=f"^the last checkpoint written, {path}, is kept$"):
-            handle(signal.SIGINT, None)
-    finally:
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+    # Run.on_signal, the handler Run.start installs, of a run whose checkpoint is path
+    run, path = MODULES[script].Run.__new__(MODULES[script].Run), tmp_path / "checkpoint.pt"
+    run.checkpoint_path, run.stop_requested_at = path, None
+    run.on_signal(signal.SIGINT, None)
+    assert run.stop_requested_at is not None
+    run.on_signal(signal.SIGINT, None)  # at once: the same signal delivered twice, no stop yet
+    run.stop_requested_at -= 2.0
+    with pytest.raises(KeyboardInterrupt, match="^no checkpoint had been written yet: there is nothing to resume$"):
+        run.on_signal(signal.SIGINT, None)
+    path.write_bytes(b"")
+    with pytest.raises(KeyboardInterrupt, match=f"^the last checkpoint written, {path}, is kept$"):
+        run.on_signal(signal.SIGINT, None)
 
 
 @pytest.mark.slow
