@@ -613,7 +613,7 @@ def main(args: Args) -> int:
                 )
                 noted = True
             stats = update(agent, optimizer, batch, args, iteration, gradient_fn)
-            if run.log_now(iteration):  # every log_every steps: reading the statistics makes a GPU wait
+            if run.log_now(iteration):  # every log_every steps, and the progress: reading statistics makes a GPU wait
                 step = run.global_step
                 writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], step)
                 if run.sps is not None:  # from this invocation's second iteration on
@@ -625,7 +625,7 @@ def main(args: Args) -> int:
                 writer.add_scalar("charts/mean_advantage", batch.advantages.mean(), step)
                 for name, values in advantage_histograms(batch).items():
                     writer.add_histogram(f"histograms/{name}", values, step)
-            if run.end_iteration():  # the SPS and checkpoints; True on a stop signal
+            if run.end_iteration():  # checkpoints; True on a stop signal (its checkpoint written)
                 return EXIT_STOPPED
         run.finish()  # model.pt with --save-model, the evaluation with --eval-episodes
     return 0
@@ -1121,8 +1121,8 @@ class Run:
         self.returns.append(episodic_return)
 
     def log_now(self, iteration: int) -> bool:
-        """Whether the iteration just done logs, and then the progress: every log_every steps (each iteration would cost
-        more than A3C's 5 steps), the last, one a signal stops; SPS (.sps) from this invocation's first iteration on."""
+        """Whether the iteration just done logs: every log_every steps (not every iteration, which costs more than
+        A3C's 5 steps), the last one and one a signal stops. If so, shows the progress and sets .sps (None at first)."""
         self.iteration, last, step = iteration, iteration == self.num_iterations, self.global_step
         self.stopping = self.stop_requested_at is not None and not last
         self.sps_start, self.sps = self.sps_start or (time.time(), step), None
