@@ -633,7 +633,7 @@ def share_optimizer_state(optimizer: torch.optim.Optimizer) -> None:
 
 
 def worker_statistics(env_stats: dict, worker: int, num_envs: int) -> dict:
-    """The normalisation statistics of one worker's envs in those of all workers' envs (merged_statistics), or
+    """The normalisation statistics of one worker's envs in those of all workers' envs (WorkerEnvs' order), or
     all of them where they are fewer, e.g. those of a synchronous run: set_env_statistics then starts every env
     from the first."""
     lo, hi = worker * num_envs, (worker + 1) * num_envs
