@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests.harness import ROOT, load_script
+from tests.harness import ROOT, load_script, run_in_process
 
 SHORT = ["--num-steps", "256", "--num-minibatches", "4", "--update-epochs", "1", "--no-compile", "--no-cuda"]
 
@@ -27,7 +27,7 @@ def uv_run(folder, *args: str) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 # loading the policy here imports my_envs, which registers again the ids tests/envs.py registered in this process
 @pytest.mark.filterwarnings("ignore:.*Overriding environment:UserWarning")
-def test_a_copied_renamed_script_runs_resumes_loads_and_refuses_an_edited_network(tmp_path, monkeypatch):
+def test_a_copied_renamed_script_runs_resumes_loads_and_refuses_an_edited_network(tmp_path, monkeypatch, capsys):
     shutil.copy(ROOT / "tests" / "envs.py", tmp_path / "my_envs.py")
     script = tmp_path / "vsop_softplus.py"
     shutil.copy(ROOT / "vsop_continuous.py", script)
@@ -37,15 +37,14 @@ def test_a_copied_renamed_script_runs_resumes_loads_and_refuses_an_edited_networ
     (run_dir,) = (tmp_path / "runs").iterdir()  # ":" is no character of a folder name
     assert run_dir.name.startswith("my_envs_Counting-v0__vsop_softplus__1__") and (run_dir / "checkpoint.pt").is_file()
 
-    # the renamed copy resumes its own run, and loads its policy in Python
-    resumed = uv_run(tmp_path, script.name, "--resume", f"runs/{run_dir.name}", "--total-timesteps", "768")
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert f"resuming runs/{run_dir.name} at global_step=512" in resumed.stdout
+    # the renamed copy, imported as its folder's Python imports it, resumes its own run and loads its policy;
+    # in this process, as `uv run` above already showed that the file starts on its own
     monkeypatch.syspath_prepend(str(tmp_path))  # my_envs, as the copy's folder is on its own sys.path
-    spec = importlib.util.spec_from_file_location("vsop_softplus", script)
-    copy = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "vsop_softplus", copy)
-    spec.loader.exec_module(copy)
+    copy = import_copy(script, monkeypatch)
+    capsys.readouterr()
+    resume = ["--resume", f"runs/{run_dir.name}", "--total-timesteps", "768", "--no-progress"]
+    assert run_in_process(copy, resume, tmp_path) == 0
+    assert f"resuming runs/{run_dir.name} at global_step=512" in capsys.readouterr().out
     assert copy.load_policy(str(run_dir))(np.zeros(1, np.float32)).shape == (1,)
     # a checkpoint names its algorithm, not its file: another algorithm still refuses it
     ppo = load_script("ppo_continuous")
@@ -58,10 +57,20 @@ def test_a_copied_renamed_script_runs_resumes_loads_and_refuses_an_edited_networ
     script.write_text(
         text.replace("for d_in in (in_dim, args.width):", "for d_in in (in_dim, args.width, args.width):")
     )
-    refused = uv_run(tmp_path, script.name, "--resume", f"runs/{run_dir.name}", "--total-timesteps", "1024")
-    assert refused.returncode == 2
-    (line,) = refused.stderr.splitlines()
-    assert line.startswith(f"vsop_softplus.py: error: --resume runs/{run_dir.name}: the saved network does not fit")
+    edited = import_copy(script, monkeypatch)
+    with pytest.raises(edited.UsageError) as refused:
+        run_in_process(edited, [*resume[:2], "--total-timesteps", "1024"], tmp_path)
+    (line,) = str(refused.value).splitlines()
+    assert line.startswith(f"--resume runs/{run_dir.name}: the saved network does not fit")
     assert 'Missing key(s) in state_dict: "critic.6.u", "critic.6.v", "critic.6.layer.weight"' in line
     assert 'Unexpected key(s) in state_dict: "critic.6.weight", "critic.6.bias"' in line
     assert "total-timesteps" not in line
+
+
+def import_copy(path, monkeypatch):
+    """The script at path imported as the module of its name."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, path.stem, module)
+    spec.loader.exec_module(module)
+    return module
