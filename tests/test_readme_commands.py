@@ -18,7 +18,6 @@ import os
 import re
 import shlex
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -29,6 +28,11 @@ from tests.harness import ROOT, load_script
 READMES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "benchmark" / "README.md"]
 RECORDER = r"""
 command_not_found_handle() { printf '%s\0' "$@" >> "$RECORD"; printf '\n\0' >> "$RECORD"; return 0; }
+"""
+# stands for the interpreter a grid preset starts: records its working folder and argv, NUL-separated
+PYTHON_RECORDER = r"""#!/bin/bash
+printf '%s\0' "$PWD" "$@" >> "$RECORD"
+printf '\n\0' >> "$RECORD"
 """
 UV_OPTIONS_WITH_VALUE = {"--extra", "--with", "--group", "--python", "--package"}
 
@@ -145,17 +149,36 @@ def check_python(where: str, script: str, flags: list[str]) -> None:
 
 
 def check_bash(where: str, script: str, flags: list[str], folder: Path) -> None:
-    """A grid preset, run as a --dry-run: it prints the grid and starts nothing."""
+    """A grid preset, run as a --dry-run: it prints the grid and starts nothing. The preset's bash runs as
+    typed; each benchmark/run.py it calls (Classic Control's calls it 80 times) runs in this process instead of
+    an interpreter of its own, which PYTHON points at a recorder of its calls."""
     flags = [f for f in flags if f != "..."]
     if "--dry-run" not in flags:
         separator = flags.index("--") if "--" in flags else len(flags)
         flags = [*flags[:separator], "--dry-run", *flags[separator:]]
-    env = dict(os.environ, PATH=os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]]))
+    record, recorder = folder / "run_py_calls", folder / "python"
+    record.write_bytes(b"")
+    recorder.write_text(PYTHON_RECORDER)
+    recorder.chmod(0o755)
+    env = dict(os.environ, PYTHON=str(recorder), RECORD=str(record))
+    command = shlex.join([script, *flags])
     result = subprocess.run(
         ["bash", str(ROOT / script), *flags], cwd=folder, env=env, capture_output=True, text=True, timeout=120
     )
-    assert result.returncode == 0, f"{where}: {shlex.join([script, *flags])}: {result.stderr[-2000:]}"
-    assert "runs in the grid" in result.stdout
+    assert result.returncode == 0, f"{where}: {command}: {result.stderr[-2000:]}"
+    calls = [call.split("\0") for call in record.read_text().split("\0\n\0") if call]
+    assert calls, f"{where}: {command} never called benchmark/run.py"
+    run = importlib.import_module("benchmark.run")
+    for cwd, tool, *argv in calls:
+        assert tool == "benchmark/run.py", f"{where}: {command} runs {tool}"
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.chdir(cwd), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = run.main(argv)
+            except SystemExit as e:  # argparse's exit 2 on a flag it does not know
+                code = e.code
+        assert code == 0, f"{where}: {command}: {shlex.join(argv)}: {err.getvalue()[-2000:]}"
+        assert "runs in the grid" in out.getvalue()
 
 
 def test_the_recorder_sees_expanded_commands_and_starts_nothing(tmp_path):
@@ -173,6 +196,8 @@ def test_a_renamed_flag_or_a_missing_uv_run_fails(tmp_path):
         check_python("here", "vsop_continuous.py", ["--env-id", "Hopper-v4", "--steps", "5"])
     with pytest.raises(pytest.fail.Exception, match="--env-ids.* is required|required.*--env-ids"):
         check_python("here", "benchmark/run.py", ["--scripts", "vsop_continuous.py", "--envs", "Hopper-v4"])
+    with pytest.raises(AssertionError, match="unrecognized arguments: --workerz 2"):  # run.py's, in a preset
+        check_bash("here", "benchmark/classic.sh", ["--workerz", "2"], tmp_path)
     with pytest.raises(AssertionError, match="missing `uv run`"):
         check_command("here", ["bash", "benchmark/procgen.sh", "--dry-run"], False, tmp_path)
 
