@@ -26,14 +26,11 @@ import tyro
 from tests.harness import ROOT, load_script
 
 READMES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "benchmark" / "README.md"]
-RECORDER = r"""
-command_not_found_handle() { printf '%s\0' "$@" >> "$RECORD"; printf '\n\0' >> "$RECORD"; return 0; }
-"""
-# stands for the interpreter a grid preset starts: records its working folder and argv, NUL-separated
-PYTHON_RECORDER = r"""#!/bin/bash
-printf '%s\0' "$PWD" "$@" >> "$RECORD"
-printf '\n\0' >> "$RECORD"
-"""
+# appends a command's argv to $RECORD, NUL-separated, a "\n" field after it (read_record reads them back)
+RECORD_ARGV = r"""printf '%s\0' "$@" >> "$RECORD"; printf '\n\0' >> "$RECORD";"""
+RECORDER = f"\ncommand_not_found_handle() {{ {RECORD_ARGV} return 0; }}\n"
+# stands for the interpreter a grid preset starts: records its working folder, then its argv
+PYTHON_RECORDER = f'#!/bin/bash\nset -- "$PWD" "$@"\n{RECORD_ARGV}\n'
 UV_OPTIONS_WITH_VALUE = {"--extra", "--with", "--group", "--python", "--package"}
 
 
@@ -56,9 +53,13 @@ def recorded_commands(block: str, folder: Path) -> list[list[str]]:
         timeout=60,
     )
     assert result.returncode == 0, result.stderr
-    fields = record.read_bytes().split(b"\0")
+    return read_record(record)
+
+
+def read_record(record: Path) -> list[list[str]]:
+    """The argvs that RECORD_ARGV appended to the file record, in order."""
     commands, current = [], []
-    for field in fields[:-1]:
+    for field in record.read_bytes().split(b"\0")[:-1]:
         if field == b"\n":
             commands.append(current)
             current = []
@@ -166,7 +167,7 @@ def check_bash(where: str, script: str, flags: list[str], folder: Path) -> None:
         ["bash", str(ROOT / script), *flags], cwd=folder, env=env, capture_output=True, text=True, timeout=120
     )
     assert result.returncode == 0, f"{where}: {command}: {result.stderr[-2000:]}"
-    calls = [call.split("\0") for call in record.read_text().split("\0\n\0") if call]
+    calls = read_record(record)
     assert calls, f"{where}: {command} never called benchmark/run.py"
     run = importlib.import_module("benchmark.run")
     for cwd, tool, *argv in calls:
