@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's MuJoCo comparison (Figure 9, and the abstract's aggregate claim) at its own budget: VSOP
-# against PPO on Gymnasium MuJoCo, 3M steps, through benchmark/run.py: 2 scripts x 6 envs x 3 seeds = 36
+# against PPO on Gymnasium MuJoCo, 3M steps, through benchmark/run.py: 2 scripts x 6 envs x 5 seeds = 60
 # runs by default. Pusher is Pusher-v5: Gymnasium's Pusher-v4 runs only under mujoco < 3.
 # Each script's defaults are its Table 3 column (configs/mujoco/*.toml hold the same values, and
 # the tests keep the two equal), so the runs take no config and their exp names are the scripts'
@@ -31,7 +31,7 @@ cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
 SCRIPTS=${SCRIPTS:-"vsop_continuous.py ppo_continuous.py"}
 ENV_IDS=${ENV_IDS:-"Hopper-v4 Walker2d-v4 HalfCheetah-v4 Ant-v4 Humanoid-v4 Pusher-v5"}
-SEEDS=${SEEDS:-"1 2 3"}
+SEEDS=${SEEDS:-"1 2 3 4 5"}
 TOTAL_TIMESTEPS=${TOTAL_TIMESTEPS:-3000000}
 
 tool_args=()

@@ -587,7 +587,7 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=60, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     commands = [line for line in result.stdout.splitlines() if line.startswith(("(cd ", "# "))]
-    assert len(commands) == 36 and all(c.endswith("--total-timesteps 3000000 --no-cuda)") for c in commands)
+    assert len(commands) == 60 and all(c.endswith("--total-timesteps 3000000 --no-cuda)") for c in commands)
     runs = [(c.split("--env-id ")[1].split()[0], c.split("--exp-name ")[1].split()[0]) for c in commands]
     # six tasks (Pusher-v5: Pusher-v4 needs mujoco < 3), the first three those of the first 18 runs
     tasks = ["Hopper-v4", "Walker2d-v4", "HalfCheetah-v4", "Ant-v4", "Humanoid-v4", "Pusher-v5"]
@@ -609,9 +609,8 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
         )
         assert result.returncode == 0, result.stderr
         files = committed.glob("*.csv.gz") if committed.is_dir() else []
-        # the grid's own seeds (1-3 by default): the folder also holds the runs of a grid of more seeds
-        exported = sum(f.name.split("__")[1] in stems and f.name.split("__")[2] in "123" for f in files)
-        summary = f"36 runs in the grid, 0 already finished, {exported} exported to benchmark/results/mujoco_3m/runs, "
+        exported = sum(f.name.split("__")[1] in stems for f in files)
+        summary = f"60 runs in the grid, 0 already finished, {exported} exported to benchmark/results/mujoco_3m/runs, "
         assert summary in result.stdout
         assert result.stdout.count("# exported, would skip: ") == exported
 
