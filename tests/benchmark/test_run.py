@@ -609,7 +609,9 @@ def test_mujoco_3m_preset_grid_skips_the_committed_results(tmp_path: Path):
         )
         assert result.returncode == 0, result.stderr
         files = committed.glob("*.csv.gz") if committed.is_dir() else []
-        exported = sum(f.name.split("__")[1] in stems for f in files)
+        # the grid's own seeds (1-5 by default): the folder may also hold the runs of a grid of more seeds
+        seeds = {"1", "2", "3", "4", "5"}
+        exported = sum(f.name.split("__")[1] in stems and f.name.split("__")[2] in seeds for f in files)
         summary = f"60 runs in the grid, 0 already finished, {exported} exported to benchmark/results/mujoco_3m/runs, "
         assert summary in result.stdout
         assert result.stdout.count("# exported, would skip: ") == exported
